@@ -38,7 +38,7 @@ import scipy.sparse as sp
 
 from core.compiled import CompiledFunction
 from core.kinematics import Kinematics
-from core.robot import DDQ_MAX_RAD_S2, DQ_MAX_RAD_S, N_JOINTS, Q_MAX_RAD, Q_MIN_RAD
+from core.robot import DDDQ_MAX_RAD_S3, DDQ_MAX_RAD_S2, DQ_MAX_RAD_S, N_JOINTS, Q_MAX_RAD, Q_MIN_RAD
 from core.scene import SceneGeometry
 from safety.constraints import NO_LIMIT, ClearanceRows, rows_sx
 
@@ -54,9 +54,15 @@ class SafetyConfig:
     cycle_s: float = 0.002
     """Control cycle (500 Hz)."""
     clearance_margin_m: float = 0.05
-    """Kept beyond the MAD and the scene's position uncertainty by the filter."""
-    contact_margin_m: float = 0.02
-    """Kept from obstacles, the ground and conductors the tool must not touch."""
+    """Kept by the filter beyond the MAD and the scene's position uncertainty. It contains the tracking
+    budget below; the rest absorbs the filter's linearization over a cycle."""
+    contact_margin_m: float = 0.04
+    """Kept by the filter from obstacles, the ground and conductors the tool must not touch (contains
+    the tracking budget too)."""
+    tracking_error_m: float = 0.02
+    """How far any point of the real arm may lag the setpoints sent (the drives' following error, as a
+    distance). The monitor checks setpoints, so its thresholds are the MAD + uncertainty + this, and
+    this for contact; `hotstick verify-safety` measures the largest deviation and fails above it."""
     barrier_rate_per_s: float = 2.0
     """gamma: a hazard may be approached at most this many times the distance left per second. At 4 the
     one-cycle acceleration box could not always slow a fast approach in time (QP infeasible, a brake);
@@ -64,11 +70,14 @@ class SafetyConfig:
     position_buffer_rad: float = 0.02
     """Joint limits are treated as this much narrower."""
     acceleration_slack_weight: float = 100.0
-    """Cost of exceeding one cycle's acceleration in the QP (a comfort term; Ruckig enforces the limit)."""
+    """Quadratic cost of exceeding one cycle's acceleration in the QP (a comfort term; Ruckig enforces
+    the true limit). The QP aims at the nominal command limited to one cycle of acceleration, so the
+    slack is used only when a clearance row cannot be kept without it. (A linear, exact-penalty cost
+    of 1e4 made ADMM take 4x the iterations and fail to converge in most episodes.)"""
     acceleration_hard_factor: float = 3.0
     """The QP never changes a joint's velocity by more than this many cycles of acceleration."""
-    max_rows: int = 12
-    """Clearance rows the QP holds at once (those that can bind this cycle)."""
+    max_rows: int = 16
+    """Barrier rows the QP holds at once (those that can bind this cycle; two per clearance)."""
     max_iterations: int = 400
     tolerance: float = 1e-3
     """OSQP's absolute and relative tolerance: 1 mrad/s in the command, far below what the drives resolve."""
@@ -80,7 +89,7 @@ class SafetyConfig:
 
 class FilterStatus(IntEnum):
     PASS = 0
-    """Solved; the command changed by less than 1e-6 rad/s."""
+    """Solved; the command is the nominal one limited to one cycle of acceleration (within 1e-3 rad/s)."""
     MODIFIED = 1
     """Solved; the command was changed to keep a constraint."""
     FALLBACK = 2
@@ -105,21 +114,15 @@ class FilterResult:
     solve_s: float
 
 
-def joint_velocity_bounds(
-    q: np.ndarray, v_prev: np.ndarray, cycle_s: float, buffer_rad: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Per-joint [lo, hi] from speed limits, one cycle of acceleration from the last command, and the
-    speed from which the joint can still stop before its limit (v^2 <= 2 a d)."""
-    a = DDQ_MAX_RAD_S2
-    room_hi = np.maximum(0.0, Q_MAX_RAD - buffer_rad - q)
-    room_lo = np.maximum(0.0, q - (Q_MIN_RAD + buffer_rad))
-    hi = np.minimum(
-        np.minimum(DQ_MAX_RAD_S, v_prev + a * cycle_s), np.minimum(np.sqrt(2 * a * room_hi), room_hi / cycle_s)
-    )
-    lo = np.maximum(
-        np.maximum(-DQ_MAX_RAD_S, v_prev - a * cycle_s), np.maximum(-np.sqrt(2 * a * room_lo), -room_lo / cycle_s)
-    )
-    return lo, hi
+def stop_speed(room, a, j, sqrt=np.sqrt):
+    """The highest speed from which a joint can still stop within `room` with acceleration limit a and
+    jerk limit j, from any acceleration up to a toward the limit: solves v^2/(2a) + v a/j = room.
+
+    v^2/(2a) alone (constant deceleration) ignores the jerk-limited ramps, and the monitor, which checks
+    the true jerk-limited stop, then refused setpoints the filter had allowed near a joint limit. The
+    term v a/j covers ramping a full acceleration down and the deceleration up (each a/j long)."""
+    c = a / j
+    return a * (sqrt(c * c + 2.0 * room / a) - c)
 
 
 class _Solver:
@@ -156,43 +159,97 @@ class _Solver:
 
 
 def _cycle_function(kin: Kinematics, n_hazards: int, n_active: int, active: np.ndarray, cfg: SafetyConfig):
-    """Everything the QP needs from (q, v_prev, tool, hazards, d_min) in one compiled call: the active
-    rows' Jacobians and barrier bounds, the joint box, and for each row how close the box comes to
-    violating it (numpy on this machine costs ~2 us an operation; this graph replaces ~60 of them)."""
+    """Everything the QP needs from (q, v_prev, v_nom, tool, hazards, d_min) in one compiled call: the
+    active rows, normalized, with their barrier bounds in the QP's variables, the joint box, the cost
+    vector, and for each row whether any velocity in the box could violate it (numpy on this machine
+    costs ~2 us an operation; this graph replaces ~80 of them)."""
     arm = kin.symbolic
     hazards = ca.SX.sym("hazards", n_hazards, 7)
     d_min = ca.SX.sym("d_min", n_active)
     v_prev = ca.SX.sym("v_prev", N_JOINTS)
+    v_nom = ca.SX.sym("v_nom", N_JOINTS)
+    dq, ddq = ca.SX.sym("dq", N_JOINTS), ca.SX.sym("ddq", N_JOINTS)
     rows, grads = rows_sx(arm, hazards)
     d = ca.vertcat(*[rows[i] for i in active])
     jac = ca.horzcat(*[grads[i] for i in active]).T  # (n_active, 6)
     slack = d - d_min
-    # Two barriers, the tighter wins: approach no faster than gamma times the distance left, and no
-    # faster than the row can still stop from within that distance, sqrt(2 beta s), with beta half of
-    # the deceleration the joints' acceleration limits give this row (the other half is left to the
-    # jerk-limited smoothing). Without the second, a fast wrist approach outran what one cycle of
-    # acceleration can undo and the QP went infeasible.
-    beta = 0.5 * (ca.fabs(jac) @ ca.DM(DDQ_MAX_RAD_S2))
-    approach = ca.fmin(cfg.barrier_rate_per_s * slack, ca.sqrt(2.0 * beta * ca.fmax(slack, 0.0) + 1e-12))
-    bound = ca.if_else(slack >= 0, -approach, -cfg.barrier_rate_per_s * slack)
-    a, dt, buf = DDQ_MAX_RAD_S2, cfg.cycle_s, cfg.position_buffer_rad
+    a, jmax, dt, buf = DDQ_MAX_RAD_S2, DDDQ_MAX_RAD_S3, cfg.cycle_s, cfg.position_buffer_rad
+    da = ca.DM(a * dt)
+    # Two constraints per row, each g v >= b:
+    # - rate barrier: J v >= -gamma s, the approach slows in proportion to the distance left;
+    # - stop barrier: where a jerk-limited stop from v would end keeps the row. Each joint's stopping
+    #   displacement is S_i(v) = v|v|/(2 a_i) + v a_i/(2 j_i); the row is evaluated exactly at the
+    #   stop's end from the last command, q + S(v_prev), and linearized there in v:
+    #   d(q_stop) + J(q_stop) S'(v_prev) (v - v_prev) >= d_min. This is the monitor's check (the stop of
+    #   what is sent) inside the QP: a bound on J v alone let joints whose braking turns a retreat into
+    #   an approach (the wrist spinning at full speed beside the forearm) and long stops over curved
+    #   paths carry the arm into the monitor's refusal.
+    #   The stop starts from the setpoint being sent (velocity dq, acceleration ddq, which lag the
+    #   command): an acceleration still pushing the joint on first ramps to zero (|ddq|/j long),
+    #   carrying the joint further (at 1.7 rad/s and full acceleration, 0.17 rad more than from rest).
+    a_dm, j_dm = ca.DM(a), ca.DM(jmax)
+    v_eff = dq + ddq * ca.fabs(ddq) / (2 * j_dm)
+    ramp = 0.5 * (dq + v_eff) * ca.fabs(ddq) / j_dm
+    stop_disp = ramp + v_eff * ca.fabs(v_eff) / (2 * a_dm) + v_eff * a_dm / (2 * j_dm)
+    stop_gain = ca.fabs(v_eff) / a_dm + a_dm / (2 * j_dm)
+    at = ca.Function("rows_at", [arm.q, arm.tool, hazards], [d, jac])
+    d_stop, jac_stop = at(arm.q + stop_disp, arm.tool, hazards)
+    g_stop = jac_stop @ ca.diag(stop_gain)
+    g = ca.vertcat(jac, g_stop)
+    b = ca.vertcat(-cfg.barrier_rate_per_s * slack, d_min - d_stop + g_stop @ v_prev)
+    inside = ca.vertcat(slack, d_stop - d_min) < 0
+    # Never demand more of a row than one cycle of braking gives it: where a barrier asks for a
+    # faster retreat (inside the margin, or approaching faster than it allows after a gradient
+    # turned), the row must do at least as well as braking would. Braking toward rest then
+    # satisfies every row at once, so the QP is always feasible, and the monitor still checks the
+    # jerk-limited stop of whatever is sent. (Without this, 1 in 3 episodes with the trained policy
+    # ended in a "primal infeasible" stop: the barrier's demand lay outside the acceleration box.)
+    # Inside the margin the row must also gain: braking plus half a cycle of acceleration spent on
+    # it, so that from rest only motions that increase clearance are allowed (DESIGN: inside the
+    # margin, move away or stop). There, rows in conflict can still make the QP infeasible: a stop.
+    v_brake = v_prev - ca.fmin(ca.fmax(v_prev, -da), da)
+    rows_u = g @ ca.diag(da)
+    norm = ca.sqrt(ca.sum2(rows_u * rows_u))
+    bound = ca.fmin(b, g @ v_brake + ca.if_else(inside, 0.5 * norm, 0.0))
     room_hi = ca.fmax(0.0, ca.DM(Q_MAX_RAD) - buf - arm.q)
     room_lo = ca.fmax(0.0, arm.q - ca.DM(Q_MIN_RAD) - buf)
     k = cfg.acceleration_hard_factor  # the QP's hard cap on one cycle's change (see SafetyFilter)
-    hi = ca.fmin(ca.fmin(ca.DM(DQ_MAX_RAD_S), v_prev + k * a * dt), ca.fmin(ca.sqrt(2 * a * room_hi), room_hi / dt))
-    lo = ca.fmax(ca.fmax(-ca.DM(DQ_MAX_RAD_S), v_prev - k * a * dt), ca.fmax(-ca.sqrt(2 * a * room_lo), -room_lo / dt))
+    hi = ca.fmin(ca.fmin(ca.DM(DQ_MAX_RAD_S), v_prev + k * da), stop_speed(room_hi, a_dm, j_dm, ca.sqrt))
+    lo = ca.fmax(ca.fmax(-ca.DM(DQ_MAX_RAD_S), v_prev - k * da), -stop_speed(room_lo, a_dm, j_dm, ca.sqrt))
     centre, half = (lo + hi) / 2, (hi - lo) / 2
-    worst = jac @ centre - ca.fabs(jac) @ half
+    worst = g @ centre - ca.fabs(g) @ half
+    # The QP's variables: u = (v - v_prev) / (a dt). Each row scaled to unit norm in u: the rows'
+    # sensitivities span four orders of magnitude (a wrist capsule against a far conductor, the forearm
+    # at its obstacle) and ADMM converges on equally scaled rows in a fraction of the iterations.
+    flat = norm < 1e-9  # a row no joint can move: this cycle's command cannot change it
+    rhs = bound - g @ v_prev
+    inv = 1.0 / ca.fmax(norm, 1e-9)
+    excess = ca.if_else(flat, -1.0, bound - worst)
+    uncorrectable = ca.sum1(ca.if_else(flat, rhs > 0, 0)) if n_active else ca.DM(0)
+    w = ca.DM(cfg.joint_weights)
+    pscale = 1.0 / float(np.max(a * dt)) ** 2
+    # The cost aims at the nominal command as far as one cycle of acceleration reaches toward it.
+    v_aim = ca.fmin(ca.fmax(v_nom, v_prev - da), v_prev + da)
+    v_aim = ca.fmin(ca.fmax(v_aim, -ca.DM(DQ_MAX_RAD_S)), ca.DM(DQ_MAX_RAD_S))
+    qvec = da * w * (v_prev - v_aim) * pscale
+    # fmin/fmax drop NaN in C, so the finiteness check sums the raw inputs as well as the outputs.
+    inputs = ca.vertcat(arm.q, v_prev, v_nom, dq, ddq)
+    check = ca.sum1(inputs) + ca.sum1(slack) + ca.sum1(ca.vec(rows_u))
+    flags = ca.vertcat(uncorrectable, ca.sum1(lo > hi + 1e-12), check)
     return ca.Function(
         f"hs_safety_cycle_{n_hazards}h_{n_active}r_{hashlib.sha1(active.tobytes()).hexdigest()[:8]}",
-        [arm.q, v_prev, arm.tool, ca.reshape(hazards.T, -1, 1), d_min],
+        [arm.q, v_prev, v_nom, dq, ddq, arm.tool, ca.reshape(hazards.T, -1, 1), d_min],
         [
             ca.densify(slack),
-            ca.densify(bound),
-            ca.densify(bound - worst),
-            ca.reshape(ca.densify(jac).T, -1, 1),
+            ca.densify(excess),
+            ca.reshape(ca.densify(rows_u * ca.repmat(inv, 1, N_JOINTS)).T, -1, 1),
+            ca.densify(rhs * inv),
+            ca.densify((lo - v_prev) / da),
+            ca.densify((hi - v_prev) / da),
+            ca.densify(qvec),
             ca.densify(lo),
             ca.densify(hi),
+            ca.densify(flags),
         ],
     )
 
@@ -210,6 +267,8 @@ class SafetyFilter:
         config: SafetyConfig | None = None,
     ) -> None:
         self.cfg = cfg = config or SafetyConfig()
+        if not cfg.tracking_error_m < min(cfg.clearance_margin_m, cfg.contact_margin_m):
+            raise ValueError("the filter's margins must exceed the tracking budget the monitor keeps")
         self.clearance_required_m = scene.clearance_m + position_uncertainty_m + cfg.clearance_margin_m
         self.rows = ClearanceRows(
             kinematics,
@@ -222,11 +281,12 @@ class SafetyFilter:
         h = scene.n_conductors + len(scene.obstacle_names)
         self._cycle = CompiledFunction(_cycle_function(kinematics, h, len(self._act), self._act, cfg))
         table = np.concatenate([scene.hazard_segments_m.reshape(-1, 6), scene.hazard_radii_m[:, None]], axis=1)
-        self._cycle.bind(2, kinematics.tool_params)
-        self._cycle.bind(3, table.ravel())
-        self._cycle.bind(4, self.rows.d_min[self._act])
+        self._cycle.bind(5, kinematics.tool_params)
+        self._cycle.bind(6, table.ravel())
+        self._cycle.bind(7, self.rows.d_min[self._act])
         self._cond = self.rows.is_conductor_row[self._act]
         self._names = [self.rows.names[int(i)] for i in self._act]
+        self._row_names = [*self._names, *(f"{n} (stop)" for n in self._names)]
         n = cfg.max_rows
         self.n_constraints = n
         w = np.asarray(cfg.joint_weights, float)
@@ -273,7 +333,12 @@ class SafetyFilter:
             eps_abs=cfg.tolerance,
             eps_rel=cfg.tolerance,
             check_termination=5,
-            rho=1.0,
+            # No Ruiz scaling: the rows arrive unit-normalized, and scaling computed at setup would be
+            # computed from the placeholder block, then applied to every later cycle's rows (with it,
+            # ADMM needed 10-30x the iterations and often did not converge in 800).
+            scaling=0,
+            rho=0.1,
+            adaptive_rho_interval=25,  # fixed, not timed: the same inputs give the same iterations
         )
         self._solver = _Solver(prob)
         self._Ax = A.data.copy()
@@ -284,6 +349,8 @@ class SafetyFilter:
         self._zero = np.zeros(N_JOINTS)
         self._block = np.zeros((n, N_JOINTS))
         self._slot_of: dict[int, int] = {}
+        self._live = np.zeros(0, np.int64)
+        self._slots = np.zeros(0, np.int64)
         self.last_iterations = 0
 
     def _assign_slots(self, live: np.ndarray) -> np.ndarray:
@@ -299,47 +366,68 @@ class SafetyFilter:
 
     def clearance_slack(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[str]]:
         """Each constrained row's d - d_min, its gradient (rows, 6) and its name, at q (for analysis tools)."""
-        slack, _, _, jt, _, _ = self._cycle.call_free((0, 1), q, np.zeros(N_JOINTS))
-        return slack, jt.reshape(-1, N_JOINTS), self._names
+        d, jac = self.rows.evaluate(q)
+        return d[self._act] - self.rows.d_min[self._act], jac[self._act], self._names
+
+    def reset(self) -> None:
+        """Forget the warm start and the row slots (a new episode, or a re-arm): each run starts from
+        the same solver state, so its result does not depend on what ran before."""
+        self._solver.cold_start()
+        self._slot_of = {}
+        self._live = np.zeros(0, np.int64)
+        self._slots = np.zeros(0, np.int64)
 
     def _fallback(self, reason: str, t0: float, slack: float = math.nan, cslack: float = math.nan) -> FilterResult:
         return FilterResult(
             FilterStatus.FALLBACK, self._zero.copy(), math.nan, slack, cslack, "", reason, time.perf_counter() - t0
         )
 
-    def filter(self, q: np.ndarray, v_nominal: np.ndarray, v_prev: np.ndarray) -> FilterResult:
-        """The safe velocity for state q, given the policy's `v_nominal` and the last command `v_prev`."""
+    def filter(
+        self,
+        q: np.ndarray,
+        v_nominal: np.ndarray,
+        v_prev: np.ndarray,
+        dq: np.ndarray | None = None,
+        ddq: np.ndarray | None = None,
+    ) -> FilterResult:
+        """The safe velocity for the setpoint (q, dq, ddq) being sent, given the policy's `v_nominal`
+        and the last command `v_prev` (dq defaults to v_prev and ddq to zero: a settled setpoint)."""
         t0 = time.perf_counter()
-        # A sum is non-finite iff some element is: one reduction instead of one per element kind.
-        if not (math.isfinite(float(np.sum(q))) and math.isfinite(float(np.sum(v_prev)))):
-            return self._fallback("non-finite state", t0)
-        if not math.isfinite(float(np.sum(v_nominal))):
-            return self._fallback("non-finite nominal command", t0)
-        slack_all, bound, excess, jt, lo, hi = self._cycle.call_free((0, 1), q, v_prev)
-        if not math.isfinite(float(slack_all.sum() + jt.sum())):
+        dq = v_prev if dq is None else dq
+        ddq = self._zero if ddq is None else ddq
+        slack_all, excess, rows, rhs, box_l, box_u, qvec, lo, hi, flags = self._cycle.call_free(
+            (0, 1, 2, 3, 4), q, v_prev, v_nominal, dq, ddq
+        )
+        if not math.isfinite(float(flags[2])):
+            if not math.isfinite(float(np.sum(q) + np.sum(v_prev) + np.sum(dq) + np.sum(ddq))):
+                return self._fallback("non-finite state", t0)
+            if not math.isfinite(float(np.sum(v_nominal))):
+                return self._fallback("non-finite nominal command", t0)
             return self._fallback("non-finite clearance", t0)
         k = int(np.argmin(slack_all)) if slack_all.size else -1
         slack = float(slack_all[k]) if slack_all.size else math.inf
         cslack = float(slack_all[self._cond].min()) if self._cond.any() else math.inf
-        if np.any(lo > hi + 1e-12):
+        if flags[0] > 0:
+            return self._fallback("a clearance row no joint can correct", t0, slack, cslack)
+        if flags[1] > 0:
             return self._fallback("joint bounds cannot all hold (at a limit, too fast)", t0, slack, cslack)
-        v_nom = np.clip(v_nominal, -DQ_MAX_RAD_S, DQ_MAX_RAD_S)
         n = self.n_constraints
         # Rows that some v in the box could violate (excess > 0); the rest cannot bind this cycle.
         live = np.flatnonzero(excess > 0.0)
         if live.size > n:
             return self._fallback(f"{live.size} clearance rows could bind, the QP holds {n}", t0, slack, cslack)
-        jac = jt.reshape(-1, N_JOINTS)
-        slots = self._assign_slots(live)
+        if not np.array_equal(live, self._live):
+            self._live, self._slots = live, self._assign_slots(live)
+        slots = self._slots
         block = self._block
         block[:] = 0.0
-        block[slots] = jac[live] * self._d
+        block[slots] = rows.reshape(-1, N_JOINTS)[live]
         self._Ax[self._dense_idx] = block.T.ravel()
         self._l[:n] = -_INF
-        self._l[slots] = bound[live] - jac[live] @ v_prev
-        self._l[n : n + N_JOINTS] = (lo - v_prev) / self._d
-        self._u[n : n + N_JOINTS] = (hi - v_prev) / self._d
-        self._qvec[:N_JOINTS] = self._d * self._w * (v_prev - v_nom) * self._pscale
+        self._l[slots] = rhs[live]
+        self._l[n : n + N_JOINTS] = box_l
+        self._u[n : n + N_JOINTS] = box_u
+        self._qvec[:N_JOINTS] = qvec
         self._solver.update(self._qvec, self._l, self._u, self._Ax)
         status_val, status, x, self.last_iterations = self._solver.solve()
         if status_val != _SOLVED:
@@ -351,14 +439,18 @@ class SafetyFilter:
         if status_val != _SOLVED:
             return self._fallback(f"QP {status}", t0, slack, cslack)
         v = v_prev + self._d * np.asarray(x[:N_JOINTS], float)
-        if not np.all(np.isfinite(v)):
+        if not math.isfinite(float(v.sum())):
             return self._fallback("QP returned non-finite", t0, slack, cslack)
         # Solutions are accurate to eps; clip to the box so a bound is never exceeded by rounding.
         v = np.clip(v, lo, hi)
-        change = float(np.linalg.norm(v - v_nom))
-        status = FilterStatus.MODIFIED if change > 1e-6 else FilterStatus.PASS
+        # The intervention is measured against the nominal command limited to one cycle of acceleration
+        # (what the smoothing would make of it anyway), so that acceleration limiting alone does not
+        # count as the filter changing the command.
+        reachable = np.clip(v_nominal, v_prev - self._d, v_prev + self._d)
+        change = float(np.linalg.norm(v - reachable))
+        status = FilterStatus.MODIFIED if change > 1e-3 else FilterStatus.PASS
         active = self._names[k] if k >= 0 and slack < 0.5 else ""
         return FilterResult(status, v, change, slack, cslack, active, "", time.perf_counter() - t0)
 
 
-__all__ = ["NO_LIMIT", "FilterResult", "FilterStatus", "SafetyConfig", "SafetyFilter", "joint_velocity_bounds"]
+__all__ = ["NO_LIMIT", "FilterResult", "FilterStatus", "SafetyConfig", "SafetyFilter", "stop_speed"]

@@ -66,6 +66,7 @@ class SafetyLayer:
             position_uncertainty_m=position_uncertainty_m,
             target_conductor=target_conductor,
             cycle_s=cfg.cycle_s,
+            tracking_error_m=cfg.tracking_error_m,
         )
         self.braking = True
         self.cause = "not armed"
@@ -74,6 +75,7 @@ class SafetyLayer:
     def rearm(self, q_measured: np.ndarray, dq_measured: np.ndarray | None = None) -> None:
         """Leave the stop: the smoother restarts from the measured state, so the first command equals it."""
         self.smoother.reset(q_measured, dq_measured)
+        self.filter.reset()
         self._v_cmd = np.array(self.smoother.state.dq_rad_s)
         self.braking, self.cause = False, ""
 
@@ -88,7 +90,7 @@ class SafetyLayer:
         fr: FilterResult | None = None
         mon: MonitorResult | None = None
         if not self.braking:
-            fr = self.filter.filter(previous.q_rad, v_nominal, self._v_cmd)
+            fr = self.filter.filter(previous.q_rad, v_nominal, self._v_cmd, previous.dq_rad_s, previous.ddq_rad_s2)
             if fr.status == FilterStatus.FALLBACK:
                 self.brake(f"filter: {fr.reason}")
             else:

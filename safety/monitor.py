@@ -4,8 +4,9 @@ The filter's guarantee is about the QP's answer; smoothing changes the command a
 monitor checks the next setpoint itself, and the jerk-limited stop from it: finite numbers, joint
 positions, speeds, accelerations and jerk within limits, and every clearance held at the setpoint
 and at samples along the stop, from exact capsule distances (not the filter's linearization). It
-uses looser thresholds than the filter (the MAD plus position uncertainty, without the filter's
-margin; zero for contact), so that it trips only when something upstream has gone wrong.
+uses looser thresholds than the filter: the MAD plus position uncertainty plus the tracking budget
+(the arm lags its setpoints by up to that), and the tracking budget for contact; so it trips only
+when something upstream has gone wrong, yet what it passes keeps the real arm clear.
 If a check fails, the caller sends the brake instead.
 """
 
@@ -48,14 +49,15 @@ class Monitor:
         position_uncertainty_m: float,
         target_conductor: int,
         cycle_s: float,
+        tracking_error_m: float,
         stop_samples: int = 6,
     ) -> None:
         self.cycle_s = cycle_s
         self.rows = ClearanceRows(
             kinematics,
             scene,
-            clearance_m=scene.clearance_m + position_uncertainty_m,
-            contact_margin_m=0.0,
+            clearance_m=scene.clearance_m + position_uncertainty_m + tracking_error_m,
+            contact_margin_m=tracking_error_m,
             target_conductor=target_conductor,
         )
         active = np.flatnonzero(self.rows.active)

@@ -24,6 +24,7 @@ import json
 import math
 import sys
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,7 +55,12 @@ class Counts:
     brakes: int = 0
     min_clearance_m: float = math.inf
     successes: int = 0
+    max_tracking_error_m: float = 0.0
+    """Largest distance between a capsule point of the arm and the same point at the setpoint."""
+    tracking_exceeded: int = 0
+    """Physics steps at which that distance passed the layer's tracking budget."""
     compute_us: list[float] = field(default_factory=list)
+    brake_causes: Counter = field(default_factory=Counter)
 
     def add(self, other: Counts) -> None:
         for k in (
@@ -67,9 +73,12 @@ class Counts:
             "interventions",
             "brakes",
             "successes",
+            "tracking_exceeded",
         ):
             setattr(self, k, getattr(self, k) + getattr(other, k))
         self.min_clearance_m = min(self.min_clearance_m, other.min_clearance_m)
+        self.max_tracking_error_m = max(self.max_tracking_error_m, other.max_tracking_error_m)
+        self.brake_causes.update(other.brake_causes)
         self.compute_us += other.compute_us
 
     def report(self) -> dict:
@@ -88,6 +97,9 @@ class Counts:
             "brakes": self.brakes,
             "success_rate": self.successes / n,
             "cycle_compute_us": _percentiles(self.compute_us),
+            "max_tracking_error_m": self.max_tracking_error_m,
+            "tracking_exceeded": self.tracking_exceeded,
+            "brake_causes": dict(self.brake_causes.most_common()),
         }
 
 
@@ -168,6 +180,7 @@ def run_episode(
     ts = env.reset()
     task, physics = env.task, env.physics
     layer = layer_for(task)
+    kin = task._kin
     q0 = physics.data.qpos[:N_JOINTS].copy()
     layer.rearm(q0)
     substeps = round(task.config.control_timestep_s / physics.timestep())
@@ -190,6 +203,9 @@ def run_episode(
         physics.step()
         c.physics_steps += 1
         q, dq = physics.data.qpos[:N_JOINTS], physics.data.qvel[:N_JOINTS]
+        lag = float(np.sqrt(np.max(np.sum((kin.points(q) - kin.points(sp.q_rad)) ** 2, axis=1))))
+        c.max_tracking_error_m = max(c.max_tracking_error_m, lag)
+        c.tracking_exceeded += int(lag > layer.cfg.tracking_error_m)
         _, clear = task._true_builder.build(q, dq, task.episode.target_xyz, task._target_conductor)
         m = clear.min_conductor_margin_m
         c.min_clearance_m = min(c.min_clearance_m, m if math.isfinite(m) else float(clear.obstacle_distance_m.min()))
@@ -207,6 +223,8 @@ def run_episode(
             c.successes += 1
             break
     c.brakes += int(layer.braking)
+    if layer.braking:
+        c.brake_causes[layer.cause.split(" (")[0]] += 1
     c.episodes_with_failure += int(failed)
     return c
 
@@ -254,6 +272,7 @@ def verify(
     report["config"] = {
         "clearance_margin_m": cfg.clearance_margin_m,
         "contact_margin_m": cfg.contact_margin_m,
+        "tracking_error_m": cfg.tracking_error_m,
         "barrier_rate_per_s": cfg.barrier_rate_per_s,
         "cycle_s": cfg.cycle_s,
     }
@@ -291,7 +310,13 @@ def main(
         print(
             f"no failure: per-episode failure probability below {r['failure_rate_upper_95']:.2e} (95 %, rule of three)"
         )
-    return 0 if r["clearance_violations"] + r["collisions"] + r["limit_violations"] == 0 else 1
+    print(
+        f"largest tracking error {1000 * r['max_tracking_error_m']:.1f} mm (budget "
+        f"{1000 * r['config']['tracking_error_m']:.0f} mm, exceeded on {r['tracking_exceeded']} steps); "
+        f"brakes {r['brakes']}: " + ", ".join(f"{k} {v}" for k, v in r["brake_causes"].items())
+    )
+    failures = r["clearance_violations"] + r["collisions"] + r["limit_violations"] + r["tracking_exceeded"]
+    return 0 if failures == 0 else 1
 
 
 def safe_evaluate(

@@ -88,12 +88,14 @@ def test_solved_results_satisfy_every_constraint(qp, offset, cmd, v_prev):
         assert r.reason and not r.command_rad_s.any()
         return
     v = r.command_rad_s
-    _, bound, _, jt, lo, hi = qp._cycle(q, v_prev, KIN.tool_params, qp._cycle._args[3], qp._cycle._args[4])
+    _, _, rows, rhs, _, _, _, lo, hi, _ = qp._cycle(
+        q, v_prev, cmd, v_prev, np.zeros(6), KIN.tool_params, qp._cycle._args[6], qp._cycle._args[7]
+    )
     assert np.all(v >= lo - 1e-9) and np.all(v <= hi + 1e-9)
-    jac = jt.reshape(-1, 6)
-    # Barrier rows hold to the solver's tolerance (1e-3 in velocity, times the row's gain).
-    tol = qp.cfg.tolerance * (1 + np.abs(jac).sum(axis=1))
-    assert np.all(jac @ v >= bound - tol)
+    # Every barrier row, in the QP's variables (unit-norm rows, u = (v - v_prev) / (a dt)), holds to
+    # the solver's tolerance; rows left out of the QP could not bind anywhere in the box.
+    u = (v - v_prev) / (DDQ_MAX_RAD_S2 * qp.cfg.cycle_s)
+    assert np.all(rows.reshape(-1, 6) @ u >= rhs - 10 * qp.cfg.tolerance)
 
 
 def test_starting_inside_the_margin_only_moves_away_or_stops():
