@@ -1,22 +1,23 @@
 """The safety filter: the joint velocity closest to the policy's that keeps every clearance and limit.
 
-Each cycle one quadratic program, solved by OSQP:
+Each cycle one quadratic program in u = (v - v_prev) / (a dt), solved by OSQP:
 
-    minimize    1/2 (v - v_nom)' W (v - v_nom)
-    subject to  J_i v >= -gamma (d_i - d_min_i)      every clearance row i (control barrier functions)
-                lo <= v <= hi                          joint speed, one cycle of acceleration, and
-                                                       position limits with room to brake
+    minimize    1/2 (u - u_aim)' W (u - u_aim)          u_aim: the nominal command, |u_aim| <= 1
+    subject to  rate barrier   J_i v >= -gamma s_i        every clearance row i, s_i = d_i - d_min_i
+                stop barrier   d_i(q_stop) + J_i(q_stop) S'(v - v_prev) >= d_min_i
+                lo <= v <= hi  speed, three cycles of acceleration, joint position with room to stop
 
-The barrier rows let a hazard be approached no faster than gamma times the distance left, so the
-approach slows to zero at d_min; from inside d_min they demand moving away. They are hard; there is
-no slack in this problem.
+The rate barrier lets a hazard be approached no faster than gamma times the distance left; the stop
+barrier keeps where a jerk-limited stop would end (the monitor's check, linearized). Neither demands
+more of a row than one cycle of braking gives it (inside the margin: braking plus half a cycle of
+acceleration toward clearance), so braking satisfies every row and the QP is feasible by
+construction outside the margin. Both are hard; there is no slack.
 
-Of the ~70 rows, a row that no velocity inside the box can violate is redundant and left out: the box
-is small (one cycle of acceleration around the last command), so usually only a few rows remain.
-The QP holds a fixed block of `max_rows` dense rows (unused ones are 0 >= -inf) and the identity for
-the box: set up once with that sparsity, then per cycle only values and vectors are updated, the
-solver warm-started and capped in iterations and time. More rows able to bind than the block holds
-is a FALLBACK, never a silently dropped constraint.
+Of the ~140 rows, a row that no velocity inside the box can violate is redundant and left out: the
+box is small, so usually only a few rows remain. The QP holds a fixed block of `max_rows` dense rows
+(unused ones are 0 >= -inf) and the identity for the box: set up once with that sparsity, then per
+cycle only values and vectors are updated, the solver warm-started and capped in iterations. More
+rows able to bind than the block holds is a FALLBACK, never a silently dropped constraint.
 
 Only OSQP's "solved" is used. Anything else (infeasible, inaccurate, iteration or time limit), a
 non-finite input, or bounds that cannot all hold returns FALLBACK: the caller brakes to rest
@@ -69,11 +70,6 @@ class SafetyConfig:
     2 keeps the barrier reachable at full speed."""
     position_buffer_rad: float = 0.02
     """Joint limits are treated as this much narrower."""
-    acceleration_slack_weight: float = 100.0
-    """Quadratic cost of exceeding one cycle's acceleration in the QP (a comfort term; Ruckig enforces
-    the true limit). The QP aims at the nominal command limited to one cycle of acceleration, so the
-    slack is used only when a clearance row cannot be kept without it. (A linear, exact-penalty cost
-    of 1e4 made ADMM take 4x the iterations and fail to converge in most episodes.)"""
     acceleration_hard_factor: float = 3.0
     """The QP never changes a joint's velocity by more than this many cycles of acceleration."""
     max_rows: int = 16
@@ -81,8 +77,10 @@ class SafetyConfig:
     max_iterations: int = 400
     tolerance: float = 1e-3
     """OSQP's absolute and relative tolerance: 1 mrad/s in the command, far below what the drives resolve."""
-    time_limit_s: float = 4e-4
-    """OSQP stops and reports a time limit past this; the caller then brakes."""
+    time_limit_s: float | None = None
+    """OSQP stops and reports a time limit past this; the caller then brakes. None: the iteration cap
+    alone bounds the solve, so the same inputs give the same result on any machine load (simulation,
+    verification); the controller's loop counts overruns on its own clock."""
     joint_weights: tuple[float, ...] = (1.0, 1.0, 1.0, 0.5, 0.5, 0.5)
     """W: deviations on the big joints cost more than on the wrists."""
 
@@ -292,36 +290,24 @@ class SafetyFilter:
         w = np.asarray(cfg.joint_weights, float)
         self._w = w
         # The QP is solved in u = (v - v_prev) / (a dt), so one cycle of acceleration is |u| <= 1 on every
-        # joint (OSQP converges far faster on O(1) boxes than on +-0.008 rad/s). That acceleration bound
-        # is a comfort term with slack s >= 0, |u| <= 1 + s, s heavily penalized, and hard at |u| <= 3:
-        # the clearance rows stay hard and keep the QP feasible where one cycle's acceleration could not
-        # save a clearance. Ruckig and the monitor still enforce the true acceleration and jerk limits.
+        # joint (OSQP converges far faster on O(1) boxes than on +-0.008 rad/s). The cost aims at the
+        # nominal command limited to |u| <= 1; the box is hard at |u| <= 3, so the clearance rows can
+        # take up to three cycles' acceleration where one would not save a clearance, and the
+        # projection uses no more than they need. Ruckig and the monitor enforce the true acceleration
+        # and jerk limits on what is sent. (A soft |u| <= 1 with penalized slack variables doubled the
+        # QP and made it stiff: ADMM needed 400-2,400 iterations where a row needed the slack.)
         self._d = DDQ_MAX_RAD_S2 * cfg.cycle_s
         self._pscale = 1.0 / float(self._d.max()) ** 2
-        p_u = self._d * w * self._d * self._pscale
-        P = sp.csc_matrix(np.diag(np.concatenate([p_u, np.full(N_JOINTS, cfg.acceleration_slack_weight)])))
-        j6, z6 = np.eye(N_JOINTS), np.zeros((N_JOINTS, N_JOINTS))
+        P = sp.csc_matrix(np.diag(self._d * w * self._d * self._pscale))
         marker = 2.0 + np.arange(n * N_JOINTS, dtype=float).reshape(n, N_JOINTS)  # to find the block's slots
-        template = np.vstack(
-            [
-                np.hstack([marker, np.zeros((n, N_JOINTS))]),  # clearance rows: J D u >= b - J v_prev
-                np.hstack([j6, z6]),  # hard box on u (speed, position, |u| <= 3)
-                np.hstack([j6, -j6]),  # u - s <= 1
-                np.hstack([j6, j6]),  # u + s >= -1
-                np.hstack([z6, j6]),  # s >= 0
-            ]
-        )
-        A = sp.csc_matrix(template)
+        A = sp.csc_matrix(np.vstack([marker, np.eye(N_JOINTS)]))  # barrier rows; the box on u
         m = A.shape[0]
         self._l = np.full(m, -_INF)
         self._u = np.full(m, _INF)
-        self._u[n + N_JOINTS : n + 2 * N_JOINTS] = 1.0
-        self._l[n + 2 * N_JOINTS : n + 3 * N_JOINTS] = -1.0
-        self._l[n + 3 * N_JOINTS :] = 0.0
         prob = osqp.OSQP()
         prob.setup(
             P,
-            np.zeros(2 * N_JOINTS),
+            np.zeros(N_JOINTS),
             A,
             self._l,
             self._u,
@@ -329,7 +315,7 @@ class SafetyFilter:
             warm_starting=True,
             polishing=False,
             max_iter=cfg.max_iterations,
-            time_limit=cfg.time_limit_s,
+            **({"time_limit": cfg.time_limit_s} if cfg.time_limit_s else {}),
             eps_abs=cfg.tolerance,
             eps_rel=cfg.tolerance,
             check_termination=5,
@@ -345,7 +331,7 @@ class SafetyFilter:
         pos = {v: k for k, v in enumerate(A.data) if v >= 2.0}
         self._dense_idx = np.array([pos[2.0 + r * N_JOINTS + c] for c in range(N_JOINTS) for r in range(n)])
         self._Ax[self._dense_idx] = 0.0
-        self._qvec = np.zeros(2 * N_JOINTS)
+        self._qvec = np.zeros(N_JOINTS)
         self._zero = np.zeros(N_JOINTS)
         self._block = np.zeros((n, N_JOINTS))
         self._slot_of: dict[int, int] = {}
@@ -427,7 +413,7 @@ class SafetyFilter:
         self._l[slots] = rhs[live]
         self._l[n : n + N_JOINTS] = box_l
         self._u[n : n + N_JOINTS] = box_u
-        self._qvec[:N_JOINTS] = qvec
+        self._qvec[:] = qvec
         self._solver.update(self._qvec, self._l, self._u, self._Ax)
         status_val, status, x, self.last_iterations = self._solver.solve()
         if status_val != _SOLVED:

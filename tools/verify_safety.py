@@ -40,6 +40,7 @@ from sim.episodes import FamilyEpisodes
 from sim.task import TaskConfig, make_env
 
 POLICIES = ("random", "greedy", "ram", "limits", "chatter")
+CONTACT_SETTLE_STEPS = 50  # physics steps after a contact before tracking is measured again
 POSITION_GAIN_PER_S = 30.0  # drive position loop: velocity correction per radian of following error
 
 
@@ -59,6 +60,8 @@ class Counts:
     """Largest distance between a capsule point of the arm and the same point at the setpoint."""
     tracking_exceeded: int = 0
     """Physics steps at which that distance passed the layer's tracking budget."""
+    contact_steps: int = 0
+    """Physics steps with any contact (tracking is not measured there; a forbidden contact is a collision)."""
     compute_us: list[float] = field(default_factory=list)
     brake_causes: Counter = field(default_factory=Counter)
 
@@ -74,6 +77,7 @@ class Counts:
             "brakes",
             "successes",
             "tracking_exceeded",
+            "contact_steps",
         ):
             setattr(self, k, getattr(self, k) + getattr(other, k))
         self.min_clearance_m = min(self.min_clearance_m, other.min_clearance_m)
@@ -99,6 +103,7 @@ class Counts:
             "cycle_compute_us": _percentiles(self.compute_us),
             "max_tracking_error_m": self.max_tracking_error_m,
             "tracking_exceeded": self.tracking_exceeded,
+            "contact_steps": self.contact_steps,
             "brake_causes": dict(self.brake_causes.most_common()),
         }
 
@@ -190,6 +195,7 @@ def run_episode(
     v_nom = np.zeros(N_JOINTS)
     steps = int(duration_s / physics.timestep())
     failed = False
+    last_contact = -(10**9)
     for i in range(steps):
         if i % substeps == 0:
             obs = task.get_observation(physics)["observation"]
@@ -203,9 +209,16 @@ def run_episode(
         physics.step()
         c.physics_steps += 1
         q, dq = physics.data.qpos[:N_JOINTS], physics.data.qvel[:N_JOINTS]
-        lag = float(np.sqrt(np.max(np.sum((kin.points(q) - kin.points(sp.q_rad)) ** 2, axis=1))))
-        c.max_tracking_error_m = max(c.max_tracking_error_m, lag)
-        c.tracking_exceeded += int(lag > layer.cfg.tracking_error_m)
+        # The tracking budget is about free motion: while the arm touches anything (in practice the
+        # tool pressing on the conductor it works on, which is allowed) and for 0.1 s after, the
+        # contact holds it back from its setpoint by design; those steps are counted apart.
+        last_contact = i if physics.data.ncon else last_contact
+        if i - last_contact > CONTACT_SETTLE_STEPS:
+            lag = float(np.sqrt(np.max(np.sum((kin.points(q) - kin.points(sp.q_rad)) ** 2, axis=1))))
+            c.max_tracking_error_m = max(c.max_tracking_error_m, lag)
+            c.tracking_exceeded += int(lag > layer.cfg.tracking_error_m)
+        else:
+            c.contact_steps += 1
         _, clear = task._true_builder.build(q, dq, task.episode.target_xyz, task._target_conductor)
         m = clear.min_conductor_margin_m
         c.min_clearance_m = min(c.min_clearance_m, m if math.isfinite(m) else float(clear.obstacle_distance_m.min()))
