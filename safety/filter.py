@@ -248,6 +248,7 @@ def _cycle_function(kin: Kinematics, n_hazards: int, n_active: int, active: np.n
             ca.densify(lo),
             ca.densify(hi),
             ca.densify(flags),
+            ca.densify(v_aim),
         ],
     )
 
@@ -381,7 +382,7 @@ class SafetyFilter:
         t0 = time.perf_counter()
         dq = v_prev if dq is None else dq
         ddq = self._zero if ddq is None else ddq
-        slack_all, excess, rows, rhs, box_l, box_u, qvec, lo, hi, flags = self._cycle.call_free(
+        slack_all, excess, rows, rhs, box_l, box_u, qvec, lo, hi, flags, aim = self._cycle.call_free(
             (0, 1, 2, 3, 4), q, v_prev, v_nominal, dq, ddq
         )
         if not math.isfinite(float(flags[2])):
@@ -432,8 +433,8 @@ class SafetyFilter:
         # The intervention is measured against the nominal command limited to one cycle of acceleration
         # (what the smoothing would make of it anyway), so that acceleration limiting alone does not
         # count as the filter changing the command.
-        reachable = np.clip(v_nominal, v_prev - self._d, v_prev + self._d)
-        change = float(np.linalg.norm(v - reachable))
+        dv = v - aim
+        change = math.sqrt(float(dv @ dv))
         status = FilterStatus.MODIFIED if change > 1e-3 else FilterStatus.PASS
         active = self._names[k] if k >= 0 and slack < 0.5 else ""
         return FilterResult(status, v, change, slack, cslack, active, "", time.perf_counter() - t0)

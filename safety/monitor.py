@@ -76,13 +76,16 @@ class Monitor:
         d = one.map(n, "serial")(qs, ca.repmat(tool, 1, n), ca.repmat(haz, 1, n))
         d_min = ca.DM(self.rows.d_min[active])
         slack = d - ca.repmat(d_min, 1, n)
-        fn = ca.Function(f"hs_monitor_{h}h_{len(active)}r_{n}s", [qs, tool, haz], [ca.mmin(slack)])
+        # The joints' room to their position limits at every sample, in the same call.
+        room = ca.fmin(qs - ca.repmat(ca.DM(Q_MIN_RAD), 1, n), ca.repmat(ca.DM(Q_MAX_RAD), 1, n) - qs)
+        fn = ca.Function(f"hs_monitor_{h}h_{len(active)}r_{n}s", [qs, tool, haz], [ca.mmin(slack), ca.mmin(room)])
         self._fn = CompiledFunction(fn)
         table = np.concatenate([scene.hazard_segments_m.reshape(-1, 6), scene.hazard_radii_m[:, None]], axis=1)
         self._fn.bind(1, kinematics.tool_params)
         self._fn.bind(2, table.ravel())
         self._n_rows = len(active)
         self._samples = stop_samples
+        self._fractions = (np.arange(stop_samples) + 1.0) / stop_samples
         self._qs = np.zeros((n, N_JOINTS))
         # |q| <= 2 pi is the UR10 range (symmetric), so one table serves every check.
         self._limits = np.concatenate(
@@ -123,11 +126,12 @@ class Monitor:
             return MonitorResult(False, "no stop trajectory", float("nan"), 0.0)
         duration = self._traj.duration
         self._qs[0] = q
-        for k, t in enumerate(np.linspace(duration / self._samples, duration, self._samples), start=1):
-            self._qs[k] = self._traj.at_time(t)[0]
-        if np.any(self._qs < Q_MIN_RAD) or np.any(self._qs > Q_MAX_RAD):
+        at = self._traj.at_time
+        for k, f in enumerate(self._fractions, start=1):
+            self._qs[k] = at(duration * f)[0]
+        lowest, room = self._fn.call_free((0,), self._qs.ravel())
+        if room[0] < 0.0:
             return MonitorResult(False, "joint position limit while stopping", float("nan"), duration)
-        (lowest,) = self._fn.call_free((0,), self._qs.ravel())
         slack = float(lowest[0])
         if not slack >= 0.0:
             return MonitorResult(False, "clearance at the setpoint or along its stop", slack, duration)

@@ -1,13 +1,22 @@
-"""Per-cycle cost of the safety layer on states recorded from the task, against the policy alone.
+"""Per-cycle cost of the safety layer on cycles recorded from the task, against the policy alone.
 
-Stages, each timed on the same recorded (state, nominal command) pairs, in one process:
-    constraints   clearance rows and their Jacobians (one compiled CasADi call)
-    filter        constraints + the OSQP solve (SafetyFilter.filter)
-    layer         filter + Ruckig + monitor (SafetyLayer.step, the whole cycle's safety work)
+Recording: episodes of the liveline family with the layer in the loop at the physics rate, driven by
+two of verify-safety's nominal policies (`greedy`, straight at the nearest conductor, which keeps
+barrier rows active, and `random`); every cycle's filter input and the layer's command sequence are
+kept. Replay, in the recorded order (so warm starts carry over as they do in the loop), each stage
+timed on the same cycles in one process:
+
+    constraints   the filter's compiled call: rows, Jacobians, barrier bounds, box (CasADi, C)
+    filter        constraints + the OSQP update and solve (SafetyFilter.filter)
+    smoothing     one Ruckig step (JerkLimitedSmoother.step)
+    monitor       the setpoint and its jerk-limited stop checked (Monitor.check)
+    whole layer   filter + smoothing + monitor (SafetyLayer.step)
     policy        OnnxPolicy.infer of the default-size actor, for comparison
-Reported: median, p99 and max in microseconds, and the fraction of cycles the filter fell back.
 
-    python tools/bench_safety.py [--states 2000]
+Reported: median, p99 and max in microseconds, OSQP iterations, how often the filter fell back, and
+the whole layer against the policy.
+
+    python tools/bench_safety.py [--episodes 6] [--seconds 2]
 """
 
 from __future__ import annotations
@@ -25,6 +34,43 @@ def _stats(t: np.ndarray) -> str:
     return f"{np.median(t):>9.1f}{np.percentile(t, 99):>9.1f}{t.max():>9.1f}"
 
 
+def _record(episodes: int, seconds: float):
+    """Per episode: the layer's scene and start, and each cycle's (q, v_nom, v_prev, dq, ddq)."""
+    from core.robot import DQ_MAX_RAD_S, N_JOINTS
+    from safety.filter import SafetyConfig
+    from sim.episodes import FamilyEpisodes
+    from sim.task import TaskConfig, make_env
+    from tools.verify_safety import POSITION_GAIN_PER_S, LayerPerScene, _nominal
+
+    env = make_env(FamilyEpisodes("liveline"), TaskConfig(), seed=7)
+    layers = LayerPerScene(SafetyConfig())
+    rng = np.random.default_rng(7)
+    runs = []
+    for e in range(episodes):
+        env.reset()
+        task, physics = env.task, env.physics
+        layer = layers(task)
+        q0 = physics.data.qpos[:N_JOINTS].copy()
+        layer.rearm(q0)
+        nominal = _nominal(("greedy", "random")[e % 2], rng, task, layer)
+        substeps = round(task.config.control_timestep_s / physics.timestep())
+        cycles, v_nom = [], np.zeros(N_JOINTS)
+        for i in range(int(seconds / physics.timestep())):
+            if i % substeps == 0:
+                v_nom = np.asarray(nominal(task.get_observation(physics)["observation"], i // substeps), float)
+            s = layer.smoother.state
+            cycles.append((s.q_rad.copy(), v_nom.copy(), layer._v_cmd.copy(), s.dq_rad_s.copy(), s.ddq_rad_s2.copy()))
+            r = layer.step(v_nom)
+            q = physics.data.qpos[:N_JOINTS]
+            cmd = r.setpoint.dq_rad_s + POSITION_GAIN_PER_S * (r.setpoint.q_rad - q)
+            physics.data.ctrl[:] = np.clip(cmd, -DQ_MAX_RAD_S, DQ_MAX_RAD_S)
+            physics.step()
+            if layer.braking:
+                break
+        runs.append((layer, q0, cycles))
+    return runs
+
+
 def main(argv: list[str] | None = None) -> int:
     import torch
 
@@ -33,77 +79,74 @@ def main(argv: list[str] | None = None) -> int:
     from learn.export import export_policy, policy_metadata
     from learn.networks import Actor
     from safety.filter import FilterStatus
-    from safety.layer import SafetyLayer
-    from sim.episodes import ListedEpisodes, default_scenario
-    from sim.task import make_env
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--states", type=int, default=2000)
-    ap.add_argument("--scenario", default="liveline")
+    ap.add_argument("--episodes", type=int, default=6)
+    ap.add_argument("--seconds", type=float, default=2.0, help="simulated time recorded per episode")
     args = ap.parse_args(argv)
 
-    sc = default_scenario(args.scenario)
-    env = make_env(ListedEpisodes(sc), seed=0)
-    rng = np.random.default_rng(0)
-    states, commands, observations = [], [], []
-    ts = env.reset()
-    while len(states) < args.states:
-        a = rng.uniform(-0.5, 0.5, 6)
-        ts = env.step(a)
-        states.append(env.physics.data.qpos[:6].copy())
-        commands.append(rng.uniform(-1, 1, 6) * 2.0)
-        observations.append(ts.observation["observation"])
-        if ts.last():
-            ts = env.reset()
-    task = env.task
-    layer = SafetyLayer(
-        task._kin,
-        task.surveyed,
-        position_uncertainty_m=sc.position_uncertainty_m,
-        target_conductor=task._target_conductor,
-    )
-    f = layer.filter
+    runs = _record(args.episodes, args.seconds)
+    n_cycles = sum(len(c) for _, _, c in runs)
+    cons, filt, smooth, mon, lay, iters, fallbacks = [], [], [], [], [], [], 0
+    for layer, q0, cycles in runs:
+        f = layer.filter
+        f.reset()
+        for q, v_nom, v_prev, dq, ddq in cycles:
+            t0 = time.perf_counter()
+            f._cycle.call_free((0, 1, 2, 3, 4), q, v_prev, v_nom, dq, ddq)
+            t1 = time.perf_counter()
+            r = f.filter(q, v_nom, v_prev, dq, ddq)
+            t2 = time.perf_counter()
+            cons.append(t1 - t0)
+            filt.append(t2 - t1)
+            iters.append(f.last_iterations)
+            fallbacks += r.status == FilterStatus.FALLBACK
+        # The whole layer, and its smoothing and monitor, on the recorded nominal sequence.
+        layer.rearm(q0)
+        for _, v_nom, _, _, _ in cycles:
+            t0 = time.perf_counter()
+            layer.step(v_nom)
+            lay.append(time.perf_counter() - t0)
+        layer.rearm(q0)
+        for _, v_nom, _, _, _ in cycles:
+            prev = layer.smoother.state
+            t0 = time.perf_counter()
+            _, sp = layer.smoother.step(np.clip(v_nom, -1.0, 1.0))
+            t1 = time.perf_counter()
+            layer.monitor.check(sp, prev)
+            t2 = time.perf_counter()
+            smooth.append(t1 - t0)
+            mon.append(t2 - t1)
+
     torch.manual_seed(0)
     actor = Actor(LAYOUT.size, (256, 256))
+    obs = np.random.default_rng(0).normal(size=(2000, LAYOUT.size)).astype(np.float32)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "p.onnx"
-        export_policy(
-            actor,
-            path,
-            metadata=policy_metadata({}, "per-ddpg", "paper", 0, {}),
-            parity_obs=np.array(observations[:500], np.float32),
-        )
+        export_policy(actor, path, metadata=policy_metadata({}, "per-ddpg", "paper", 0, {}), parity_obs=obs[:500])
         policy = OnnxPolicy(path)
+        pol = []
+        for o in obs:
+            t0 = time.perf_counter()
+            policy.infer(o)
+            pol.append(time.perf_counter() - t0)
 
-        def time_each(fn) -> np.ndarray:
-            out = np.empty(len(states))
-            for i in range(len(states)):
-                t0 = time.perf_counter()
-                fn(i)
-                out[i] = time.perf_counter() - t0
-            return out * 1e6
-
-        zeros = np.zeros(6)
-        cons = time_each(lambda i: f.clearance_slack(states[i]))
-        fallbacks = []
-        filt = time_each(
-            lambda i: fallbacks.append(f.filter(states[i], commands[i], zeros).status == FilterStatus.FALLBACK)
-        )
-
-        def layer_step(i: int) -> None:
-            if i % 25 == 0:
-                layer.rearm(states[i])
-            layer.step(commands[i])
-
-        lay = time_each(layer_step)
-        pol = time_each(lambda i: policy.infer(observations[i]))
-    print(f"{len(states)} recorded states of '{sc.name}', nominal commands uniform in +-2 rad/s")
+    us = {k: np.array(v) * 1e6 for k, v in (("c", cons), ("f", filt), ("s", smooth), ("m", mon), ("l", lay))}
+    pol_us = np.array(pol) * 1e6
+    print(f"{n_cycles} cycles recorded from {len(runs)} liveline episodes (greedy and random nominal policies)")
     print(f"{'stage':<13}{'median us':>9}{'p99 us':>9}{'max us':>9}")
-    for name, t in (("constraints", cons), ("filter (QP)", filt), ("whole layer", lay), ("policy", pol)):
+    names = ("constraints", "filter (QP)", "smoothing", "monitor", "whole layer")
+    for name, t in zip(names, us.values(), strict=True):
         print(f"{name:<13}{_stats(t)}")
+    print(f"{'policy':<13}{_stats(pol_us)}")
+    it = np.array(iters)
     print(
-        f"filter fell back on {100 * np.mean(fallbacks):.1f} % of states; "
-        f"whole layer / policy (median): {np.median(lay) / np.median(pol):.1f}x"
+        f"OSQP iterations median {np.median(it):.0f}, p99 {np.percentile(it, 99):.0f}, max {it.max()}; "
+        f"filter fell back on {100 * fallbacks / max(1, len(iters)):.2f} % of cycles"
+    )
+    print(
+        f"whole layer / policy: median {np.median(us['l']) / np.median(pol_us):.1f}x, "
+        f"p99 {np.percentile(us['l'], 99) / np.percentile(pol_us, 99):.1f}x"
     )
     return 0
 

@@ -88,7 +88,7 @@ def test_solved_results_satisfy_every_constraint(qp, offset, cmd, v_prev):
         assert r.reason and not r.command_rad_s.any()
         return
     v = r.command_rad_s
-    _, _, rows, rhs, _, _, _, lo, hi, _ = qp._cycle(
+    _, _, rows, rhs, _, _, _, lo, hi, _, _ = qp._cycle(
         q, v_prev, cmd, v_prev, np.zeros(6), KIN.tool_params, qp._cycle._args[6], qp._cycle._args[7]
     )
     assert np.all(v >= lo - 1e-9) and np.all(v <= hi + 1e-9)
