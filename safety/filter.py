@@ -208,7 +208,8 @@ def _cycle_function(kin: Kinematics, n_hazards: int, n_active: int, active: np.n
     v_brake = v_prev - ca.fmin(ca.fmax(v_prev, -da), da)
     rows_u = g @ ca.diag(da)
     norm = ca.sqrt(ca.sum2(rows_u * rows_u))
-    bound = ca.fmin(b, g @ v_brake + ca.if_else(inside, 0.5 * norm, 0.0))
+    braking = g @ v_brake
+    bound = ca.fmin(b, braking + ca.if_else(inside, 0.5 * norm, 0.0))
     room_hi = ca.fmax(0.0, ca.DM(Q_MAX_RAD) - buf - arm.q)
     room_lo = ca.fmax(0.0, arm.q - ca.DM(Q_MIN_RAD) - buf)
     k = cfg.acceleration_hard_factor  # the QP's hard cap on one cycle's change (see SafetyFilter)
@@ -242,6 +243,7 @@ def _cycle_function(kin: Kinematics, n_hazards: int, n_active: int, active: np.n
             ca.densify(excess),
             ca.reshape(ca.densify(rows_u * ca.repmat(inv, 1, N_JOINTS)).T, -1, 1),
             ca.densify(rhs * inv),
+            ca.densify((ca.fmin(b, braking) - g @ v_prev) * inv),  # the retry's: braking alone
             ca.densify((lo - v_prev) / da),
             ca.densify((hi - v_prev) / da),
             ca.densify(qvec),
@@ -382,7 +384,7 @@ class SafetyFilter:
         t0 = time.perf_counter()
         dq = v_prev if dq is None else dq
         ddq = self._zero if ddq is None else ddq
-        slack_all, excess, rows, rhs, box_l, box_u, qvec, lo, hi, flags, aim = self._cycle.call_free(
+        slack_all, excess, rows, rhs, rhs_braking, box_l, box_u, qvec, lo, hi, flags, aim = self._cycle.call_free(
             (0, 1, 2, 3, 4), q, v_prev, v_nominal, dq, ddq
         )
         if not math.isfinite(float(flags[2])):
@@ -419,7 +421,11 @@ class SafetyFilter:
         status_val, status, x, self.last_iterations = self._solver.solve()
         if status_val != _SOLVED:
             # A stale warm start (the active set changed) can stall ADMM or fake an infeasibility
-            # certificate: one retry from a cold start before giving up.
+            # certificate: one retry from a cold start before giving up. Inside the margin, rows that
+            # each demand a gain can conflict; the retry asks of them only what braking gives (still
+            # no worse than a stop for any row, and feasible by construction).
+            self._l[slots] = rhs_braking[live]
+            self._solver.update(self._qvec, self._l, self._u, self._Ax)
             self._solver.cold_start()
             status_val, status, x, it = self._solver.solve()
             self.last_iterations += it

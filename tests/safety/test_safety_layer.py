@@ -88,14 +88,15 @@ def test_solved_results_satisfy_every_constraint(qp, offset, cmd, v_prev):
         assert r.reason and not r.command_rad_s.any()
         return
     v = r.command_rad_s
-    _, _, rows, rhs, _, _, _, lo, hi, _, _ = qp._cycle(
+    _, _, rows, rhs, rhs_braking, _, _, _, lo, hi, _, _ = qp._cycle(
         q, v_prev, cmd, v_prev, np.zeros(6), KIN.tool_params, qp._cycle._args[6], qp._cycle._args[7]
     )
     assert np.all(v >= lo - 1e-9) and np.all(v <= hi + 1e-9)
     # Every barrier row, in the QP's variables (unit-norm rows, u = (v - v_prev) / (a dt)), holds to
     # the solver's tolerance; rows left out of the QP could not bind anywhere in the box.
     u = (v - v_prev) / (DDQ_MAX_RAD_S2 * qp.cfg.cycle_s)
-    assert np.all(rows.reshape(-1, 6) @ u >= rhs - 10 * qp.cfg.tolerance)
+    # (the retry, where the rows inside the margin conflict, asks of each only what braking gives)
+    assert np.all(rows.reshape(-1, 6) @ u >= np.minimum(rhs, rhs_braking) - 10 * qp.cfg.tolerance)
 
 
 def test_starting_inside_the_margin_only_moves_away_or_stops():
