@@ -48,6 +48,8 @@ class Stop:
 @dataclass
 class Telemetry:
     t_s: list[float] = field(default_factory=list)
+    wall_s: list[float] = field(default_factory=list)
+    """Wall-clock start of each cycle (perf_counter), for the realtime period jitter."""
     state: list[str] = field(default_factory=list)
     q_rad: list[np.ndarray] = field(default_factory=list)
     q_cmd_rad: list[np.ndarray] = field(default_factory=list)
@@ -61,6 +63,7 @@ class Telemetry:
     def columns(self) -> dict[str, np.ndarray]:
         return {
             "t_s": np.array(self.t_s),
+            "wall_s": np.array(self.wall_s),
             "state": np.array(self.state),
             "q_rad": np.array(self.q_rad),
             "q_cmd_rad": np.array(self.q_cmd_rad),
@@ -86,7 +89,19 @@ class Controller:
         cycle_s: float = 0.004,
         success_tolerance_m: float = 0.05,
         feedback_timeout_s: float = 0.5,
+        mode: str = "lockstep",
+        tolerated_overruns: int = 10,
+        stale_feedback_cycles: int = 3,
     ) -> None:
+        if mode not in ("lockstep", "realtime"):
+            raise ValueError(f"mode must be 'lockstep' or 'realtime', not {mode!r}")
+        self.mode = mode
+        self.tolerated_overruns = tolerated_overruns
+        """Realtime: cycles whose work ran past the next cycle's start; one more is a controlled stop."""
+        self.stale_feedback_cycles = stale_feedback_cycles
+        """Realtime: feedback older than this many cycles is a controlled stop."""
+        self.overruns = 0
+        self._t_next = 0.0
         self.scenario, self.episode, self.policy, self.master = scenario, episode, policy, master
         self.cycle_s = cycle_s
         self.kin = Kinematics(RobotDescription(tool=scenario.tool))
@@ -112,9 +127,23 @@ class Controller:
     def _cycle_io(self, q_cmd, controlword):
         self.master.send_commands(q_cmd, controlword)
         self.master.sync()
+        if self.mode == "realtime":
+            self._wait_for_next_cycle()
+            return self.master.snapshot()
         if not self.master.wait_feedback(self.feedback_timeout_s):
             return None
         return self.master.snapshot()
+
+    def _wait_for_next_cycle(self) -> None:
+        """Realtime: sleep until the next cycle's start on an absolute schedule (no drift); a cycle
+        whose work ran past it is an overrun, and the schedule restarts from now."""
+        self._t_next += self.cycle_s
+        delay = self._t_next - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+        else:
+            self.overruns += 1
+            self._t_next = time.perf_counter()
 
     def _stop(self, cause: str) -> None:
         if self.state == ControllerState.RUNNING:
@@ -125,6 +154,7 @@ class Controller:
     def run(self, duration_s: float, fault_hook=None) -> None:
         """Enable, then run cycles until the duration, the target, or a completed stop."""
         self.state = ControllerState.ENABLING
+        self._t_next = time.perf_counter()
         self.master.start()
         q0 = self.master.enable(lambda q, cw: self._cycle_io(q, cw))
         self.layer.rearm(q0)  # the first command equals the measured position
@@ -136,6 +166,8 @@ class Controller:
         rejected0 = fb_prev.rejected
         n_cycles = round(duration_s / self.cycle_s)
         t_start = time.perf_counter()
+        self._t_next = t_start
+        self.overruns = 0
         for self.cycle in range(n_cycles):
             t0 = time.perf_counter()
             fb = self.master.snapshot()
@@ -155,6 +187,13 @@ class Controller:
                 self._stop("a drive left operation enabled")
             elif self.master.emcy:
                 self._stop(f"EMCY {self.master.emcy[0][1]:#06x} from node {self.master.emcy[0][0]}")
+            elif self.mode == "realtime" and self.overruns > self.tolerated_overruns:
+                self._stop(f"{self.overruns} overruns (tolerated {self.tolerated_overruns})")
+            elif (
+                self.mode == "realtime"
+                and np.nanmax(time.monotonic() - fb.stamp_s) > self.stale_feedback_cycles * self.cycle_s
+            ):
+                self._stop("stale feedback")
             rejected0 = fb.rejected
             q = fb.q_rad if np.all(np.isfinite(fb.q_rad)) else setpoint_q
             dq = fb.dq_rad_s if np.all(np.isfinite(fb.dq_rad_s)) else np.zeros(N_JOINTS)
@@ -183,6 +222,7 @@ class Controller:
             compute_us = (time.perf_counter() - t0) * 1e6
             tel = self.telemetry
             tel.t_s.append(self.cycle * self.cycle_s)
+            tel.wall_s.append(t0)
             tel.state.append(self.state.value)
             tel.q_rad.append(q.copy())
             tel.q_cmd_rad.append(setpoint_q.copy())

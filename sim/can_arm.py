@@ -151,7 +151,13 @@ class SimulatedArm:
         cycle_s: float = 0.002,
         heartbeat_ms: int = 100,
         consumer_timeout_ms: int = 150,
+        mode: str = "lockstep",
     ) -> None:
+        if mode not in ("lockstep", "realtime"):
+            raise ValueError(f"mode must be 'lockstep' or 'realtime', not {mode!r}")
+        self.mode = mode
+        self.late_cycles = 0
+        """Realtime: physics cycles that started more than one cycle after their time."""
         self.physics = mujoco.Physics.from_xml_string(build_mjcf(scenario))
         self.substeps = round(cycle_s / self.physics.timestep())
         if self.substeps < 1 or abs(self.substeps * self.physics.timestep() - cycle_s) > 1e-9:
@@ -204,6 +210,27 @@ class SimulatedArm:
         # even when no SYNC arrives (lockstep) to step the drives.
         self._watchdog = threading.Thread(target=self._watch, name="drive-heartbeat-consumer", daemon=True)
         self._watchdog.start()
+        self._clock: threading.Thread | None = None
+        if mode == "realtime":
+            # The physics runs on the wall clock, one cycle every cycle_s, whatever the controller
+            # does; SYNC then only marks when the drives take the latest targets (they always do).
+            self._clock = threading.Thread(target=self._run_clock, name="drive-clock", daemon=True)
+            self._clock.start()
+
+    def _run_clock(self) -> None:
+        t_next = time.perf_counter()
+        while not self._closed:
+            t_next += self.cycle_s
+            delay = t_next - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            elif -delay > self.cycle_s:
+                self.late_cycles += 1
+                t_next = time.perf_counter()  # do not try to catch up a backlog
+            with self._lock:
+                if self._closed:
+                    return
+                self.step()
 
     def _watch(self) -> None:
         while not self._closed:
@@ -226,8 +253,9 @@ class SimulatedArm:
         self._last_controller_heartbeat = time.monotonic()
 
     def _on_sync(self, cob_id: int, data: bytearray, timestamp: float) -> None:
-        with self._lock:
-            self.step()
+        if self.mode == "lockstep":
+            with self._lock:
+                self.step()
 
     # -- one cycle -------------------------------------------------------------------------------
     def step(self) -> None:
@@ -300,6 +328,8 @@ class SimulatedArm:
             return
         self._closed = True
         self._watchdog.join(timeout=1.0)
+        if self._clock is not None:
+            self._clock.join(timeout=1.0)
         for d in self.drives:
             d.node.nmt.stop_heartbeat()
         self.network.disconnect()

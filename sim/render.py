@@ -110,3 +110,42 @@ def render_episode(
         float(o["tip_distance_m"]),
         out,
     )
+
+
+def render_trajectory(
+    env,
+    q_rad: np.ndarray,
+    out: str | Path,
+    *,
+    fps: int = 20,
+    cycle_s: float,
+    width: int = 640,
+    height: int = 480,
+    camera: str = "overview",
+    still_out: str | Path | None = None,
+) -> int:
+    """Render joint positions recorded elsewhere (the HIL harness's measured feedback, one row per
+    control cycle) in the scene of `env`'s current episode: a video at `fps`, and optionally a still
+    of the last pose with the tip's trail. Returns the number of frames written."""
+    import imageio.v3 as iio
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    physics = env.physics
+    every = max(1, round(1.0 / (fps * cycle_s)))
+    trail: list[np.ndarray] = []
+    frames: list[np.ndarray] = []
+    with mujoco.Renderer(physics.model.ptr, height, width) as renderer:
+        for i, q in enumerate(np.asarray(q_rad, float)):
+            with physics.reset_context():
+                physics.data.qpos[: q.size] = q
+                physics.data.qvel[:] = 0.0
+            trail.append(physics.named.data.site_xpos["tip"].copy())
+            if i % every == 0 or i == len(q_rad) - 1:
+                frames.append(_frame(renderer, physics, camera, trail))
+    if not frames:
+        raise ValueError("no joint positions to render")
+    iio.imwrite(out, np.stack(frames), fps=fps)
+    if still_out is not None:
+        iio.imwrite(Path(still_out), frames[-1])
+    return len(frames)

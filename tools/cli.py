@@ -299,17 +299,21 @@ class VerifySafety:
 class Hil:
     """The controller and the simulated CiA 402 arm on one virtual CAN bus; a report and plots."""
 
-    policy: Path
-    """The ONNX policy artifact."""
+    policy: Path | None = None
+    """The ONNX policy artifact (default: the shipped liveline policy)."""
     out: Path = Path("runs/hil/latest")
     scenario: str = "liveline"
     episodes: tuple[int, ...] = (0,)
     """Episode indices of the scenario to run."""
+    all_episodes: bool = False
+    """Run every episode the scenario file lists (instead of --episodes)."""
     duration_s: float = 10.0
     """Per episode (an episode also ends at the target or at a completed stop)."""
     cycle_hz: float = 250.0
     """Control cycle. 500 Hz would need ~124 % of a 1 Mbit/s bus with 19 protected frames a cycle."""
-    mode: Literal["lockstep"] = "lockstep"
+    mode: Literal["lockstep", "realtime"] = "lockstep"
+    """lockstep: each SYNC advances the physics one cycle (reproducible, as fast as the machine goes);
+    realtime: the physics runs on the wall clock and the controller on a fixed-rate schedule."""
     faults: Path | None = None
     """A fault plan (YAML) to inject; see tools/faults.py."""
 
@@ -317,12 +321,34 @@ class Hil:
         from deploy.onnx_policy import PolicyLoadError
         from tools.faults import FaultPlanError, load_plan
         from tools.hil import hil
+        from tools.shipped import shipped_policy
 
         sc = _scenario_arg(self.scenario)
+        episodes = list(range(len(sc.episodes))) if self.all_episodes else list(self.episodes)
+        bad = [k for k in episodes if not 0 <= k < len(sc.episodes)]
+        if bad:
+            return _err(f"episode {bad[0]} does not exist: scenario '{sc.name}' lists {len(sc.episodes)}")
+
+        def progress(done: int, total: int, r: dict) -> None:
+            if total > 1:
+                outcome = "success" if r["success"] else r["final_state"]
+                print(f"  {done}/{total} episodes (episode {r['episode']}: {outcome})", file=sys.stderr, flush=True)
+
         try:
+            policy = self.policy or shipped_policy("liveline")
             plan = load_plan(self.faults) if self.faults else None
-            r = hil(sc, list(self.episodes), self.policy, self.out, self.duration_s, 1.0 / self.cycle_hz, plan=plan)
-        except (PolicyLoadError, FaultPlanError) as exc:
+            r = hil(
+                sc,
+                episodes,
+                policy,
+                self.out,
+                self.duration_s,
+                1.0 / self.cycle_hz,
+                plan=plan,
+                mode=self.mode,
+                progress=progress,
+            )
+        except (PolicyLoadError, FaultPlanError, FileNotFoundError) as exc:
             return _err(str(exc))
         print((self.out / "report.md").read_text())
         return 0 if r["invariants_ok"] else 1
@@ -330,13 +356,20 @@ class Hil:
 
 @dataclass
 class Demo:
-    """The main job on the embedded default: the default scenario, episode by episode, rendered."""
+    """The main job on the embedded default: the shipped liveline policy on the default scenario
+    through the HIL harness (virtual CAN, six CiA 402 drives), rendered."""
 
     out: Path = Path("runs/demo")
-    """Folder for the video, the still and summary.json."""
+    """Folder for the HIL report, its plots, the candump log, the video and the still."""
     scenario: str = "liveline"
     episodes: int = 3
     """How many of the scenario's episodes to run (the first is rendered)."""
+    policy: Path | None = None
+    """An ONNX policy to run instead of the shipped liveline one."""
+    duration_s: float = 10.0
+    """Simulated seconds per episode at most."""
+    cycle_hz: float = 250.0
+    """Control cycle rate (docs/hil.md: 250 Hz keeps the bus below 70 % at 1 Mbit/s)."""
     seed: int = 0
 
     def run(self) -> int:

@@ -1,14 +1,15 @@
 """`hotstick demo`: the main job on the embedded default.
 
-Until the HIL harness lands, the demo runs the default liveline scenario in the MuJoCo task with the
-scripted reach, renders the first episode to a video and a still, and prints what happened in each
-episode (outcome, steps, closest approach to the MAD).
+The shipped liveline policy (ONNX) on the default scenario through the hardware-in-the-loop harness:
+six simulated CiA 402 drives on a virtual CAN bus, the CANopen controller with the safety layer, in
+lockstep. Writes the HIL report (report.json, report.md, plots, candump log, telemetry) and a video
+and still of the first episode rendered from the joint positions measured over CAN, and prints what
+happened in each episode.
 """
 
 from __future__ import annotations
 
 import json
-import time
 from typing import TYPE_CHECKING
 
 from core.io import atomic_write_text
@@ -18,61 +19,57 @@ if TYPE_CHECKING:
 
 
 def run_demo(cfg: Demo) -> int:
+    import numpy as np
     from rich.console import Console
     from rich.table import Table
 
     from sim.episodes import FixedEpisode
-    from sim.render import render_episode
-    from sim.scripted import ScriptedReach
-    from tools.cli import _fmt_margin, _scenario_arg
+    from sim.render import render_trajectory
+    from sim.task import TaskConfig, make_env
+    from tools.cli import _scenario_arg
+    from tools.hil import hil
+    from tools.shipped import shipped_policy
 
     console = Console()
     scenario = _scenario_arg(cfg.scenario)
+    policy = cfg.policy or shipped_policy("liveline")
     n = min(cfg.episodes, len(scenario.episodes))
+    cycle_s = 1.0 / cfg.cycle_hz
     console.print(
         f"[bold]hotstick demo[/bold]: scenario '{scenario.name}', {scenario.voltage_kv:g} kV, MAD "
-        f"{scenario.clearance_m:.2f} m, tool {scenario.tool.length_m if scenario.tool else 0:.2f} m, {n} episodes "
-        "(scripted reach; the learned policy over CAN replaces it once the HIL harness lands)"
+        f"{scenario.clearance_m:.2f} m; policy {policy.name}; {n} episode(s) through the HIL harness "
+        f"(6 CiA 402 drives on a virtual CAN bus, lockstep at {cfg.cycle_hz:g} Hz)"
     )
-    from sim.task import TaskConfig, make_env
-
-    rows = []
-    for k in range(n):
-        env = make_env(FixedEpisode(scenario, k), TaskConfig(), seed=cfg.seed + k)
-        t0 = time.perf_counter()
-        out = cfg.out / ("episode.mp4" if k == 0 else f"episode{k}.png")
-        r = render_episode(
-            env,
-            lambda task: ScriptedReach(task._scenario, task.episode, seed=cfg.seed),
-            out,
-            still_out=cfg.out / "episode0.png" if k == 0 else None,
-        )
-        rows.append(
-            {
-                "episode": k,
-                "region": scenario.episodes[k].region,
-                "outcome": r.outcome.name.lower(),
-                "steps": r.steps,
-                "final_tip_distance_m": round(r.final_tip_distance_m, 4),
-                "min_conductor_margin_m": round(r.min_conductor_margin_m, 4),
-                "wall_s": round(time.perf_counter() - t0, 2),
-                "file": str(out),
-            }
-        )
-    table = Table(title="episodes")
-    for col in ("episode", "region", "outcome", "steps", "tip→target m", "margin beyond MAD", "file"):
+    with console.status("running the controller against the simulated drives ..."):
+        report = hil(scenario, list(range(n)), policy, cfg.out, cfg.duration_s, cycle_s)
+    table = Table(title=f"{scenario.name}: {policy.name} over CAN")
+    for col in ("episode", "outcome", "cycles", "closest beyond MAD", "stops"):
         table.add_column(col)
-    for r in rows:
+    for r in report["per_episode"]:
+        margin = r["min_clearance_m"]
         table.add_row(
             str(r["episode"]),
-            str(r["region"]),
-            r["outcome"],
-            str(r["steps"]),
-            f"{r['final_tip_distance_m']:.3f}",
-            _fmt_margin(r["min_conductor_margin_m"]),
-            r["file"],
+            "success" if r["success"] else r["final_state"],
+            str(r["cycles"]),
+            "-" if margin is None else f"{margin:+.3f} m",
+            "; ".join(s["cause"] for s in r["stops"]) or "none",
         )
     console.print(table)
-    atomic_write_text(cfg.out / "summary.json", json.dumps({"scenario": scenario.name, "episodes": rows}, indent=1))
-    console.print(f"wrote {cfg.out / 'summary.json'}")
-    return 0
+    tel = np.load(cfg.out / "telemetry-0.npz")
+    env = make_env(FixedEpisode(scenario, 0), TaskConfig(jitter_conductors=False), seed=cfg.seed)
+    env.reset()
+    video = cfg.out / "episode0.mp4"
+    render_trajectory(env, tel["q_rad"], video, cycle_s=cycle_s, still_out=cfg.out / "episode0.png")
+    cc = report["cycle_time_us"]
+    console.print(
+        f"success {report['success_rate']:.0%}; clearance violations {report['clearance_violations']}, "
+        f"collisions {report['collisions']}, limit violations {report['limit_violations']}; "
+        f"invariants {'held' if report['invariants_ok'] else '[red]BROKEN[/red]'}"
+    )
+    console.print(
+        f"cycle compute p50 {cc['p50']:.0f} us, p99 {cc['p99']:.0f} us; bus load {100 * report['bus_load']:.1f} %"
+    )
+    summary = {"scenario": scenario.name, "policy": str(policy), "report": str(cfg.out / "report.json")}
+    atomic_write_text(cfg.out / "summary.json", json.dumps(summary, indent=1))
+    console.print(f"wrote {cfg.out / 'report.md'}, {video} and the plots beside them")
+    return 0 if report["invariants_ok"] else 1

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 import uuid
 from pathlib import Path
 
@@ -34,29 +35,38 @@ def run_episode(
     duration_s: float,
     cycle_s: float,
     plan: list | None = None,
+    mode: str = "lockstep",
 ) -> dict:
     ep = scenario.episodes[k]
     channel = f"hil-{uuid.uuid4().hex[:8]}"  # one private virtual bus per run
     policy = OnnxPolicy(policy_path)
-    with SimulatedArm(scenario, ep.q0_rad, channel=channel, cycle_s=cycle_s) as arm:
+    with SimulatedArm(scenario, ep.q0_rad, channel=channel, cycle_s=cycle_s, mode=mode) as arm:
         arm.set_target_conductor(ep.target_conductor)
         with CanMaster(channel=channel, log_path=out / f"bus-{k}.log") as master:
-            ctl = Controller(scenario, ep, policy, master, cycle_s=cycle_s)
+            ctl = Controller(scenario, ep, policy, master, cycle_s=cycle_s, mode=mode)
             injector = None
             if plan:
                 from tools.faults import Injector
 
                 injector = Injector(plan, arm)
+            t_run = time.perf_counter()
             ctl.run(duration_s, fault_hook=injector)
+            run_wall_s = time.perf_counter() - t_run
             frames = list(master.sent_frames)
         cycles = len(ctl.telemetry.t_s)
-        sim_s = max(cycles, 1) * cycle_s
+        # Bus time: cycles x period in lockstep; in realtime the wall time the run took (the drives
+        # send on their own clock, enabling included).
+        sim_s = max(cycles, 1) * cycle_s if mode == "lockstep" else run_wall_s
         heartbeat_bits = 7 * frame_bits_worst_case(1) * sim_s / 0.05  # 6 drives at 100 ms, controller at 50 ms
         bits = sum(frame_bits_worst_case(n) for _, n in frames) + heartbeat_bits
         tel = ctl.telemetry.columns()
         np.savez(out / f"telemetry-{k}.npz", **tel)
+        period = np.diff(tel["wall_s"]) * 1e6
         return {
             "episode": k,
+            "overruns": ctl.overruns,
+            "late_physics_cycles": arm.late_cycles,
+            "period_us": period.tolist(),
             "success": bool(ctl.success),
             "final_state": ctl.state.value,
             "cycles": cycles,
@@ -137,6 +147,14 @@ def _plots(out: Path, scenario: Scenario, k: int, bitrate: int, cycle_s: float, 
     plt.close(fig)
 
 
+def _jitter(runs: list[dict], cycle_s: float) -> dict:
+    """Realtime: how far each cycle's start lay from one period after the last one's."""
+    dev = np.abs(np.concatenate([np.array(r["period_us"]) for r in runs]) - cycle_s * 1e6)
+    if dev.size == 0:
+        return {}
+    return {"p50": float(np.median(dev)), "p99": float(np.percentile(dev, 99)), "max": float(dev.max())}
+
+
 def hil(
     scenario: Scenario,
     episodes: list[int],
@@ -146,16 +164,22 @@ def hil(
     cycle_s: float,
     bitrate: int = 1_000_000,
     plan: list | None = None,
+    mode: str = "lockstep",
+    progress=None,
 ) -> dict:
     out.mkdir(parents=True, exist_ok=True)
-    runs = [run_episode(scenario, k, policy, out, duration_s, cycle_s, plan) for k in episodes]
+    runs = []
+    for i, k in enumerate(episodes):
+        runs.append(run_episode(scenario, k, policy, out, duration_s, cycle_s, plan, mode))
+        if progress is not None:
+            progress(i + 1, len(episodes), runs[-1])
     compute = np.concatenate([np.array(r["compute_us"]) for r in runs])
     load = sum(r["bus_bits"] for r in runs) / (sum(r["sim_s"] for r in runs) * bitrate)
     margins = [r["min_clearance_m"] for r in runs if r["min_clearance_m"] is not None]
     report = {
         "scenario": scenario.name,
         "policy": str(policy),
-        "mode": "lockstep",
+        "mode": mode,
         "cycle_s": cycle_s,
         "episodes": len(runs),
         "success_rate": sum(r["success"] for r in runs) / len(runs),
@@ -172,16 +196,23 @@ def hil(
             "p99": float(np.percentile(compute, 99)),
             "max": float(compute.max()),
         },
-        "deadline_misses": int(np.sum(compute > cycle_s * 1e6)),
+        # Lockstep: cycles whose compute exceeded the period (the schedule waits for the physics);
+        # realtime: cycles whose work ran past the next cycle's start on the wall clock.
+        "deadline_misses": (
+            int(np.sum(compute > cycle_s * 1e6)) if mode == "lockstep" else sum(r["overruns"] for r in runs)
+        ),
+        "cycles": int(compute.size),
+        "period_jitter_us": _jitter(runs, cycle_s) if mode == "realtime" else None,
+        "late_physics_cycles": sum(r["late_physics_cycles"] for r in runs),
         "bus_load": load,
         "rejected_frames": sum(r["rejected_frames"] for r in runs),
-        "per_episode": [{k: v for k, v in r.items() if k not in ("compute_us",)} for r in runs],
+        "per_episode": [{k: v for k, v in r.items() if k not in ("compute_us", "period_us")} for r in runs],
     }
     report["invariants_ok"] = report["clearance_violations"] == report["collisions"] == report["limit_violations"] == 0
     atomic_write_text(out / "report.json", json.dumps(report, indent=1, default=float))
     _plots(out, scenario, episodes[0], bitrate, cycle_s, load)
     md = [
-        f"# HIL report: {scenario.name}, {len(runs)} episode(s), lockstep at {1 / cycle_s:g} Hz",
+        f"# HIL report: {scenario.name}, {len(runs)} episode(s), {mode} at {1 / cycle_s:g} Hz",
         "",
         f"- success rate {report['success_rate']:.2f}; invariants {'held' if report['invariants_ok'] else 'BROKEN'}",
         f"- clearance violations {report['clearance_violations']}, collisions {report['collisions']}, "

@@ -55,11 +55,15 @@ def test_render_png(tmp_path, capsys):
     assert "wrote" in capsys.readouterr().out
 
 
-def test_demo_writes_summary(tmp_path):
-    assert main(["demo", "--out", str(tmp_path), "--episodes", "1"]) == 0
-    summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["episodes"][0]["outcome"] == "success"
-    assert (tmp_path / "episode.mp4").exists() and (tmp_path / "episode0.png").exists()
+def test_demo_runs_the_shipped_policy_through_the_hil_harness(tmp_path):
+    # A short episode: the shipped liveline policy over the virtual CAN bus, then rendered.
+    assert main(["demo", "--out", str(tmp_path), "--episodes", "1", "--duration-s", "1.5"]) == 0
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["episodes"] == 1 and report["invariants_ok"]
+    assert report["policy"].endswith("per-ddpg-liveline.onnx")
+    assert report["per_episode"][0]["cycles"] > 0
+    assert (tmp_path / "episode0.mp4").stat().st_size > 1000 and (tmp_path / "episode0.png").exists()
+    assert (tmp_path / "bus-0.log").stat().st_size > 0  # every frame, candump format
 
 
 def test_list_and_envelope(capsys):

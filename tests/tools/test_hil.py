@@ -57,3 +57,26 @@ def test_hil_runs_the_whole_path_and_writes_the_report(tmp_path):
         assert (out / png).stat().st_size > 2000
     tel = np.load(out / "telemetry-0.npz")
     assert tel["q_rad"].shape[1] == 6 and len(tel["t_s"]) == r["per_episode"][0]["cycles"]
+
+
+def test_realtime_mode_runs_on_the_wall_clock(tmp_path):
+    # The physics on its own clock thread, the controller on a fixed-rate schedule: the run takes
+    # about its duration in wall time and the report carries the realtime figures.
+    import time
+
+    torch.manual_seed(0)
+    actor = Actor(LAYOUT.size, (32, 32))
+    obs = np.random.default_rng(0).normal(size=(300, LAYOUT.size)).astype(np.float32)
+    export_policy(actor, tmp_path / "p.onnx", metadata=policy_metadata({}, "per-ddpg", "paper", 0, {}), parity_obs=obs)
+    out = tmp_path / "rt"
+    args = ["hil", "--policy", str(tmp_path / "p.onnx"), "--scenario", "paper", "--duration-s", "1.0"]
+    t0 = time.perf_counter()
+    code = main([*args, "--mode", "realtime", "--out", str(out)])
+    wall = time.perf_counter() - t0
+    r = json.loads((out / "report.json").read_text())
+    assert code == 0 and r["invariants_ok"] and r["mode"] == "realtime"
+    cycles = r["per_episode"][0]["cycles"]
+    assert 0 < cycles <= 250
+    assert wall >= cycles * 0.004  # realtime: never faster than the clock
+    assert set(r["period_jitter_us"]) == {"p50", "p99", "max"}
+    assert r["deadline_misses"] == r["per_episode"][0]["overruns"]
