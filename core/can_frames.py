@@ -23,6 +23,7 @@ from pathlib import Path
 
 COUNTS_PER_REV = 1 << 20
 COUNTER_MODULO = 15  # E2E profile 1: 0..14; 15 is reserved
+MAX_DELTA_COUNTER = 3  # at most two frames lost in a row are tolerated as LOST
 
 COMMAND_BASE, FEEDBACK_BASE, VELOCITY_BASE = 0x200, 0x180, 0x280
 SYNC_COB = 0x080
@@ -70,7 +71,10 @@ class FrameError(IntEnum):
     REPEATED = 3
     """Same counter as the last frame: replayed or stuck."""
     LOST = 4
-    """Counter jumped: frames were lost in between (the count is in `lost`)."""
+    """Counter jumped: frames were lost in between (the count is in `lost`); the payload is current."""
+    WRONG_SEQUENCE = 5
+    """Counter moved by more than MAX_DELTA_COUNTER: an old (delayed) frame or a counter jump. Not
+    used; the receiver keeps its last good counter (E2E profile 1's MaxDeltaCounter)."""
 
 
 @dataclass(frozen=True)
@@ -103,13 +107,17 @@ class E2EReceiver:
         counter = body[6] & 0x0F
         if crc8_sae_j1850(body, self.data_id) != crc or counter >= COUNTER_MODULO:
             return Checked(FrameError.CRC, b"", counter)
-        last, self.last = self.last, counter
+        last = self.last
         if last is not None:
             step = (counter - last) % COUNTER_MODULO
             if step == 0:
                 return Checked(FrameError.REPEATED, body[:6], counter)
+            if step > MAX_DELTA_COUNTER:
+                return Checked(FrameError.WRONG_SEQUENCE, b"", counter)
+            self.last = counter
             if step != 1:
                 return Checked(FrameError.LOST, body[:6], counter, lost=step - 1)
+        self.last = counter
         return Checked(FrameError.OK, body[:6], counter)
 
 

@@ -10,6 +10,7 @@ arrival (CRC, counter) and time-stamped, so the loop can refuse stale or corrupt
 
 from __future__ import annotations
 
+import contextlib
 import math
 import threading
 import time
@@ -96,6 +97,8 @@ class CanMaster:
         self._hb_task = None
         self.sent_frames: list[tuple[int, int]] = []  # (cob id, data length) for bus load
         self.emcy: list[tuple[int, int]] = []
+        self.bus_off: str | bool = False
+        """False, or why the bus refused a frame (latched)."""
         for i in NODE_IDS:
             self.network.subscribe(FEEDBACK_BASE + i, self._on_feedback)
             self.network.subscribe(VELOCITY_BASE + i, self._on_velocity)
@@ -108,7 +111,7 @@ class CanMaster:
         c = self._rx[i].check(bytes(data))
         self.sent_frames.append((cob, len(data)))
         with self._lock:
-            if c.error in (FrameError.CRC, FrameError.LENGTH, FrameError.REPEATED):
+            if c.error in (FrameError.CRC, FrameError.LENGTH, FrameError.REPEATED, FrameError.WRONG_SEQUENCE):
                 self.fb.rejected += 1
                 return
             self.fb.lost += c.lost
@@ -165,7 +168,8 @@ class CanMaster:
     def pause_heartbeat(self) -> None:
         """Stop the heartbeat (a stalled controller, for fault injection)."""
         if self._hb_task is not None:
-            self._hb_task.stop()
+            with contextlib.suppress(can.CanError, OSError):  # the bus is already gone: nothing is sent
+                self._hb_task.stop()
             self._hb_task = None
 
     def enable(self, cycle, timeout_cycles: int = 200) -> np.ndarray:
@@ -197,7 +201,8 @@ class CanMaster:
             target = 0 if q_target_rad is None or not math.isfinite(q_target_rad[k]) else rad_to_counts(q_target_rad[k])
             cob = COMMAND_BASE + i
             data = protect(pack_command(controlword, target), self._tx_counter[i], cob)
-            self.network.send_message(cob, data)
+            if not self._send(cob, data):
+                return
             self._tx_counter[i] += 1
             self.sent_frames.append((cob, 8))
 
@@ -205,8 +210,21 @@ class CanMaster:
         with self._lock:
             self._fresh.clear()
             self._cycle_event.clear()
-        self.network.send_message(SYNC_COB, b"")
-        self.sent_frames.append((SYNC_COB, 0))
+        if self._send(SYNC_COB, b""):
+            self.sent_frames.append((SYNC_COB, 0))
+
+    def _send(self, cob: int, data: bytes) -> bool:
+        """Send one frame; a bus that refuses it (bus-off, interface down) latches `bus_off`: the
+        controller must stop and the drives' heartbeat consumers take over."""
+        if self.bus_off:
+            return False
+        try:
+            self.network.send_message(cob, data)
+        except (can.CanError, OSError) as exc:
+            self.bus_off = f"{type(exc).__name__}: {exc}"
+            self.pause_heartbeat()
+            return False
+        return True
 
     def wait_feedback(self, timeout_s: float) -> bool:
         return self._cycle_event.wait(timeout_s)

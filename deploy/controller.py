@@ -102,6 +102,7 @@ class Controller:
         """Realtime: feedback older than this many cycles is a controlled stop."""
         self.overruns = 0
         self._t_next = 0.0
+        self._feedback_wait_s = feedback_timeout_s
         self.scenario, self.episode, self.policy, self.master = scenario, episode, policy, master
         self.cycle_s = cycle_s
         self.kin = Kinematics(RobotDescription(tool=scenario.tool))
@@ -130,7 +131,7 @@ class Controller:
         if self.mode == "realtime":
             self._wait_for_next_cycle()
             return self.master.snapshot()
-        if not self.master.wait_feedback(self.feedback_timeout_s):
+        if self.master.bus_off or not self.master.wait_feedback(self._feedback_wait_s):
             return None
         return self.master.snapshot()
 
@@ -163,7 +164,7 @@ class Controller:
         v_nom = np.zeros(N_JOINTS)
         last_cmd = np.zeros(N_JOINTS)
         setpoint_q = q0.copy()
-        rejected0 = fb_prev.rejected
+        rejected0, lost0 = fb_prev.rejected, fb_prev.lost
         n_cycles = round(duration_s / self.cycle_s)
         t_start = time.perf_counter()
         self._t_next = t_start
@@ -180,21 +181,23 @@ class Controller:
             if not np.all(np.isfinite(fb.q_rad)) or not np.all(np.isfinite(fb.dq_rad_s)):
                 self._stop("non-finite feedback")
             elif fb.rejected > rejected0:
-                self._stop("corrupted feedback frame")
+                self._stop("rejected feedback frame (CRC, length, repeated or out-of-sequence counter)")
+            elif fb.lost > lost0:
+                self._stop(f"lost feedback frames ({fb.lost - lost0}, alive counter gap)")
             elif np.any(jump > 2.0 * DQ_MAX_RAD_S * self.cycle_s + 1e-3):
                 self._stop("implausible feedback jump")
             elif any(cia402.state_of(int(w)) != cia402.State.OPERATION_ENABLED for w in fb.statusword):
                 self._stop("a drive left operation enabled")
             elif self.master.emcy:
                 self._stop(f"EMCY {self.master.emcy[0][1]:#06x} from node {self.master.emcy[0][0]}")
-            elif self.mode == "realtime" and self.overruns > self.tolerated_overruns:
-                self._stop(f"{self.overruns} overruns (tolerated {self.tolerated_overruns})")
+            elif self.overruns > self.tolerated_overruns:
+                self._stop(f"overruns: {self.overruns} (tolerated {self.tolerated_overruns})")
             elif (
                 self.mode == "realtime"
                 and np.nanmax(time.monotonic() - fb.stamp_s) > self.stale_feedback_cycles * self.cycle_s
             ):
                 self._stop("stale feedback")
-            rejected0 = fb.rejected
+            rejected0, lost0 = fb.rejected, fb.lost
             q = fb.q_rad if np.all(np.isfinite(fb.q_rad)) else setpoint_q
             dq = fb.dq_rad_s if np.all(np.isfinite(fb.dq_rad_s)) else np.zeros(N_JOINTS)
             obs, clear = self.builder.build(q, dq, self.episode.target_xyz, self.tc, last_cmd)
@@ -220,6 +223,8 @@ class Controller:
             setpoint_q = r.setpoint.q_rad
             last_cmd = r.setpoint.dq_rad_s
             compute_us = (time.perf_counter() - t0) * 1e6
+            if self.mode == "lockstep" and compute_us > self.cycle_s * 1e6:
+                self.overruns += 1  # lockstep has no wall-clock deadline: the cycle's own work is measured
             tel = self.telemetry
             tel.t_s.append(self.cycle * self.cycle_s)
             tel.wall_s.append(t0)
@@ -239,12 +244,23 @@ class Controller:
                     self.stops[-1].reaction_cycles = self.cycle - self.stops[-1].cycle
                 self.state = ControllerState.DONE if self.success else ControllerState.FAULT
             new = self._cycle_io(setpoint_q, cia402.ENABLE_OPERATION)
-            if new is None:
-                self._stop("feedback timeout")
+            if self.master.bus_off:
+                # Nothing can be sent: the drives' heartbeat consumers stop the arm. Leaving this
+                # state takes a new controller run (a re-arm), never a resume.
+                self._stop(f"bus off ({self.master.bus_off})")
                 self.state = ControllerState.FAULT
                 break
+            if new is None:
+                # Feedback missing (a dropped or delayed frame): stop, and keep commanding the brake
+                # from the setpoints; later cycles wait only briefly for feedback that may not come.
+                late = self.master.snapshot()
+                if late.rejected > rejected0:
+                    self._stop("rejected feedback frame (CRC, length, repeated or out-of-sequence counter)")
+                self._stop("feedback timeout")
+                self._feedback_wait_s = min(self._feedback_wait_s, 0.02)
             if self.state in (ControllerState.DONE, ControllerState.FAULT):
                 break
         self.wall_s = time.perf_counter() - t_start
         # Controlled end: switch the drives off (their brakes hold the joints).
-        self._cycle_io(setpoint_q, cia402.SHUTDOWN)
+        if not self.master.bus_off:
+            self._cycle_io(setpoint_q, cia402.SHUTDOWN)

@@ -80,7 +80,7 @@ class Drive:
 
     def on_command(self, data: bytes, q_rad: float) -> None:
         got = self.rx.check(bytes(data))
-        if got.error in (FrameError.CRC, FrameError.LENGTH, FrameError.REPEATED):
+        if got.error in (FrameError.CRC, FrameError.LENGTH, FrameError.REPEATED, FrameError.WRONG_SEQUENCE):
             self.counters.frames_rejected += 1
             return
         if got.error == FrameError.LOST:
@@ -156,6 +156,8 @@ class SimulatedArm:
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode must be 'lockstep' or 'realtime', not {mode!r}")
         self.mode = mode
+        self._tamper: dict[int, list] = {}
+        self._held: tuple[int, bytes] | None = None
         self.late_cycles = 0
         """Realtime: physics cycles that started more than one cycle after their time."""
         self.physics = mujoco.Physics.from_xml_string(build_mjcf(scenario))
@@ -285,6 +287,13 @@ class SimulatedArm:
             self._send(d, FEEDBACK_BASE, 0, pack_feedback(d.statusword(), rad_to_counts(float(q[j]))))
             self._send(d, VELOCITY_BASE, 1, pack_velocity(rad_to_counts(float(dq[j])), d.error_code))
 
+    def advance(self, seconds: float) -> None:
+        """Lockstep: let the drives' own clock run for `seconds` of simulated time without a SYNC
+        (after the controller fell silent, e.g. bus-off), so their quick stop can complete."""
+        for _ in range(round(seconds / self.cycle_s)):
+            with self._lock:
+                self.step()
+
     def _count(self) -> None:
         data = self.physics.data
         q, dq = data.qpos[:N_JOINTS], data.qvel[:N_JOINTS]
@@ -317,10 +326,37 @@ class SimulatedArm:
         self.target_conductor = self._scene.conductor_index(name)
         self._target_name = f"conductor/{name}" if name else None
 
+    def tamper_feedback(self, node: int, kind: str, cycles: int = 1) -> None:
+        """Fault injection on node's position frames for the next `cycles` cycles: 'drop' (the frame
+        is lost on the bus; its counter value is used up), 'delay' (sent one cycle late, after the next
+        frame), 'replay' (sent twice), 'counter_jump' (the alive counter skips ahead by 5 once)."""
+        if kind not in ("drop", "delay", "replay", "counter_jump"):
+            raise ValueError(f"unknown feedback fault {kind!r}")
+        self._tamper[node] = [kind, cycles]
+
     def _send(self, d: Drive, base: int, stream: int, payload: bytes) -> None:
         cob = base + d.node.id
-        self.network.send_message(cob, protect(payload, d.tx_counter[stream], cob))
+        t = self._tamper.get(d.node.id) if base == FEEDBACK_BASE else None
+        if t is not None and t[0] == "counter_jump":
+            d.tx_counter[stream] += 5
+        frame = protect(payload, d.tx_counter[stream], cob)
         d.tx_counter[stream] += 1
+        held, self._held = self._held, None
+        if t is None or t[0] == "counter_jump":
+            self.network.send_message(cob, frame)
+        elif t[0] == "replay":
+            self.network.send_message(cob, frame)
+            self.network.send_message(cob, frame)
+        elif t[0] == "delay":
+            self._held = (cob, frame)
+        if held is not None and held[0] == cob:
+            self.network.send_message(*held)  # the delayed frame, after a newer one
+        elif held is not None:
+            self._held = held
+        if t is not None:
+            t[1] -= 1
+            if t[1] <= 0:
+                del self._tamper[d.node.id]
 
     # -- lifecycle -------------------------------------------------------------------------------
     def close(self) -> None:

@@ -7,12 +7,21 @@
       - {kind: wild_policy, cycle: 200}                 # ... by 1e3 rad/s
       - {kind: drive_fault, cycle: 120, node: 4}        # the drive faults (EMCY following error)
       - {kind: stall, cycle: 80, seconds: 0.4}          # the controller sends nothing, not even heartbeats
+      - {kind: drop_feedback, cycle: 60, node: 5}       # a position frame lost on the bus
+      - {kind: delay_feedback, cycle: 60, node: 5}      # ... sent one cycle late (after a newer one)
+      - {kind: replay_feedback, cycle: 60, node: 5}     # ... sent twice
+      - {kind: counter_jump, cycle: 60, node: 5}        # the alive counter skips ahead by 5
+      - {kind: nan_feedback, cycle: 60, node: 2}        # a position read as NaN
+      - {kind: overrun, cycle: 60, cycles: 15}          # the loop's work takes two periods, 15 times
+      - {kind: bus_off, cycle: 60}                      # the controller's CAN interface goes bus-off
+      - {kind: target_in_clearance, cycle: 10}          # the target moved onto a conductor it must not near
 
 Every kind must end in a controlled stop with the invariants held; `check` says whether it did.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +31,28 @@ import numpy as np
 from core.can_frames import FEEDBACK_BASE, pack_feedback, protect
 from deploy.onnx_policy import PolicyResult, PolicyStatus
 
-KINDS = ("corrupt_feedback", "feedback_jump", "nan_policy", "wild_policy", "drive_fault", "stall")
+KINDS = (
+    "corrupt_feedback",
+    "feedback_jump",
+    "nan_policy",
+    "wild_policy",
+    "drive_fault",
+    "stall",
+    "drop_feedback",
+    "delay_feedback",
+    "replay_feedback",
+    "counter_jump",
+    "nan_feedback",
+    "overrun",
+    "bus_off",
+    "target_in_clearance",
+)
+TAMPER = {
+    "drop_feedback": "drop",
+    "delay_feedback": "delay",
+    "replay_feedback": "replay",
+    "counter_jump": "counter_jump",
+}
 
 
 @dataclass(frozen=True)
@@ -32,6 +62,8 @@ class Fault:
     node: int = 1
     rad: float = 0.5
     seconds: float = 0.4
+    cycles: int = 15
+    """overrun: for how many consecutive cycles."""
 
 
 class FaultPlanError(ValueError):
@@ -74,6 +106,11 @@ class Injector:
         # A replaced policy output stays pending until the controller's next policy tick takes it.
         override = self._pending
         for f in self.plan:
+            if f.kind == "overrun" and f.cycle <= ctl.cycle < f.cycle + f.cycles:
+                if ctl.cycle == f.cycle:
+                    self.injected.append((f, ctl.cycle))
+                time.sleep(2 * ctl.cycle_s)  # this cycle's work takes two periods
+                continue
             if ctl.cycle != f.cycle:
                 continue
             self.injected.append((f, ctl.cycle))
@@ -106,4 +143,31 @@ class Injector:
                 ctl.master._hb_task = ctl.master.network.send_periodic(
                     0x77F, bytes([0x05]), ctl.master.heartbeat_ms / 1000
                 )
+            elif f.kind in TAMPER:
+                self.arm.tamper_feedback(f.node, TAMPER[f.kind])
+            elif f.kind == "nan_feedback":
+                fb.q_rad = fb.q_rad.copy()
+                fb.q_rad[f.node - 1] = np.nan
+            elif f.kind == "bus_off":
+                ctl.master.network.bus.shutdown()  # the interface refuses every frame from now on
+            elif f.kind == "target_in_clearance":
+                ctl.episode = dataclasses.replace(ctl.episode, target_xyz=_inside_clearance(ctl))
         return fb, override
+
+
+def _inside_clearance(ctl) -> np.ndarray:
+    """The middle of the energized conductor nearest the tool that is not its target: a target no
+    conductive part may approach within the MAD (the tool would have to bring the wrist inside it)."""
+    scene = ctl.scene
+    if scene.n_conductors == 0:
+        raise FaultPlanError("target_in_clearance needs a scenario with conductors")
+    tip = ctl.kin.tip(ctl.layer.smoother.state.q_rad)
+    best, point = np.inf, None
+    for c in range(scene.n_conductors):
+        if c == ctl.tc and scene.n_conductors > 1:
+            continue
+        a, b = scene.hazard_segments_m[c]
+        mid = (np.asarray(a) + np.asarray(b)) / 2
+        if np.linalg.norm(mid - tip) < best:
+            best, point = float(np.linalg.norm(mid - tip)), mid
+    return np.asarray(point, float)

@@ -52,6 +52,11 @@ def run_episode(
             t_run = time.perf_counter()
             ctl.run(duration_s, fault_hook=injector)
             run_wall_s = time.perf_counter() - t_run
+            if master.bus_off and mode == "lockstep":
+                # The controller can send nothing more, so no SYNC advances the physics: wait out the
+                # drives' heartbeat consumer (wall clock), then let their clock run while they stop.
+                time.sleep(arm.consumer_timeout_s + 0.05)
+                arm.advance(1.0)
             frames = list(master.sent_frames)
         cycles = len(ctl.telemetry.t_s)
         # Bus time: cycles x period in lockstep; in realtime the wall time the run took (the drives

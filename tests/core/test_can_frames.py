@@ -46,8 +46,11 @@ def test_counter_sequence_repeat_and_loss():
     frames = [protect(pack_feedback(0x27, k), k, 0x181) for k in range(40)]
     assert all(rx.check(f).error == FrameError.OK for f in frames[:20])  # wraps past 14
     assert rx.check(frames[19]).error == FrameError.REPEATED  # replayed
-    got = rx.check(frames[23])
-    assert got.error == FrameError.LOST and got.lost == 3
+    got = rx.check(frames[22])
+    assert got.error == FrameError.LOST and got.lost == 2
+    assert rx.check(frames[21]).error == FrameError.WRONG_SEQUENCE  # delayed: older than the last
+    assert rx.check(frames[30]).error == FrameError.WRONG_SEQUENCE  # a counter jump of 8
+    assert rx.check(frames[23]).error == FrameError.OK  # the last good counter was kept
     assert rx.check(b"\x00" * 7).error == FrameError.LENGTH
     assert unpack_feedback(frames[5][:6]) == (0x27, 5)
     assert COUNTER_MODULO == 15

@@ -27,12 +27,18 @@ def holding_policy(tmp_path_factory):
 
 
 CASES = {
-    "corrupt_feedback": ("corrupted feedback frame", {"node": 2}),
+    "corrupt_feedback": ("rejected feedback frame", {"node": 2}),
     "feedback_jump": ("implausible feedback jump", {"node": 3, "rad": 0.5}),
     "nan_policy": ("policy: nonfinite_output", {}),
     "wild_policy": ("policy:", {}),
     "drive_fault": (("a drive left operation enabled", "EMCY 0x8611"), {"node": 4}),
     "stall": (("a drive left operation enabled", "EMCY 0x8130"), {"seconds": 0.3}),
+    "drop_feedback": ("feedback timeout", {"node": 5}),
+    "delay_feedback": ("feedback timeout", {"node": 5}),
+    "replay_feedback": ("rejected feedback frame", {"node": 5}),
+    "counter_jump": ("rejected feedback frame", {"node": 5}),
+    "nan_feedback": ("non-finite feedback", {"node": 2}),
+    "overrun": ("overruns: 11", {"cycles": 15}),
 }
 
 
@@ -69,8 +75,8 @@ def test_fault_kind_ends_in_a_controlled_stop(tmp_path, holding_policy, kind):
     assert stops[0]["reaction_s"] is not None  # the stop completed: the arm came to rest
     ep = r["per_episode"][0]
     assert ep["at_rest"]
-    if kind == "corrupt_feedback":
-        assert r["rejected_frames"] >= 1
+    if kind in ("corrupt_feedback", "replay_feedback", "counter_jump", "delay_feedback"):
+        assert r["rejected_frames"] >= 1  # detected, never used
     if kind == "drive_fault":
         assert any(code == 0x8611 for _, code in ep["emcy"])
     if kind == "stall":
@@ -82,3 +88,22 @@ def test_a_bad_plan_is_refused(tmp_path, holding_policy, capsys):
     plan.write_text("faults:\n  - {kind: meteor, cycle: 3}\n")
     assert main(["hil", "--policy", str(holding_policy), "--faults", str(plan), "--out", str(tmp_path / "x")]) == 2
     assert "meteor" in capsys.readouterr().err
+
+
+def test_bus_off_faults_the_controller_and_the_drives_stop_on_their_own(tmp_path, holding_policy):
+    import yaml
+
+    plan = tmp_path / "plan.yaml"
+    plan.write_text(yaml.safe_dump({"faults": [{"kind": "bus_off", "cycle": 40}]}))
+    out = tmp_path / "hil"
+    args = ["hil", "--policy", str(holding_policy), "--scenario", "paper", "--duration-s", "1.5", "--out", str(out)]
+    assert main([*args, "--faults", str(plan)]) == 0
+    r = json.loads((out / "report.json").read_text())
+    ep = r["per_episode"][0]
+    assert r["stops"][0]["cause"].startswith("bus off") and r["stops"][0]["cycle"] == 40
+    assert ep["final_state"] == "fault"  # no resume: leaving fault takes a new run (a re-arm)
+    # The controller fell silent: every drive's heartbeat consumer quick-stopped (and, stopped, left for
+    # switch on disabled as its quick stop option says); the arm is at rest.
+    stopped = ("quick stop active", "switch on disabled", "fault")
+    assert all(s in stopped for s in ep["drive_states"]), ep["drive_states"]
+    assert ep["at_rest"] and r["invariants_ok"]
