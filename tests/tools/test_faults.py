@@ -107,3 +107,21 @@ def test_bus_off_faults_the_controller_and_the_drives_stop_on_their_own(tmp_path
     stopped = ("quick stop active", "switch on disabled", "fault")
     assert all(s in stopped for s in ep["drive_states"]), ep["drive_states"]
     assert ep["at_rest"] and r["invariants_ok"]
+
+
+def test_a_target_inside_the_clearance_is_not_followed_into_it(tmp_path):
+    # A policy that drives at its target (the shipped paper one); at cycle 10 the target moves onto
+    # the nearest energized conductor. The layer must keep every conductive part out of the MAD.
+    import yaml
+
+    from tools.shipped import shipped_policy
+
+    plan = tmp_path / "plan.yaml"
+    plan.write_text(yaml.safe_dump({"faults": [{"kind": "target_in_clearance", "cycle": 10}]}))
+    out = tmp_path / "hil"
+    args = ["hil", "--policy", str(shipped_policy("paper")), "--scenario", "liveline", "--duration-s", "3"]
+    assert main([*args, "--faults", str(plan), "--out", str(out)]) == 0
+    r = json.loads((out / "report.json").read_text())
+    assert r["faults_injected"] == 1 and r["invariants_ok"]
+    assert r["clearance_violations"] == 0 and r["min_clearance_m"] >= 0.0
+    assert r["success_rate"] == 0.0  # the moved target is never reached
