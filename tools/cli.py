@@ -189,7 +189,7 @@ class Eval:
     """Evaluate a policy: success / collision / incomplete overall and per region, as the paper's tables."""
 
     policy: Path
-    """A checkpoint (runs/NAME/policy.pt or checkpoint.pt)."""
+    """A checkpoint (runs/NAME/policy.pt or checkpoint.pt) or an exported .onnx artifact."""
     scenarios: str = "paper"
     """A scenario file (its episodes, cycled) or a family name (fresh scenes drawn with --seed)."""
     episodes: int = 100

@@ -95,6 +95,29 @@ def load_policy(path: Path):
     return (lambda obs: agent.act(obs, rng, explore=False)), cfg
 
 
+def _onnx_policy(path: Path):
+    """An exported artifact as the task's policy (normalized actions), through `deploy.OnnxPolicy`
+    with all its checks: the figures are those of the file a controller would run. A refused call
+    (non-finite observation or output) holds still."""
+    import numpy as np
+
+    from core.robot import DQ_MAX_RAD_S, N_JOINTS
+    from deploy.onnx_policy import OnnxPolicy, PolicyLoadError, PolicyStatus
+    from learn.checkpoint import CheckpointError
+
+    try:
+        p = OnnxPolicy(path)
+    except PolicyLoadError as exc:
+        raise CheckpointError(str(exc)) from None
+    zero = np.zeros(N_JOINTS)
+
+    def act(obs):
+        r = p.infer(np.asarray(obs, np.float32))
+        return r.action_rad_s / DQ_MAX_RAD_S if r.status == PolicyStatus.OK else zero
+
+    return act, p.metadata.get("hotstick.algo", "onnx")
+
+
 def eval_main(
     policy: Path, scenarios: str, episodes: int, seed: int, json_out: Path | None, quiet: bool, safety: bool = False
 ) -> int:
@@ -109,7 +132,11 @@ def eval_main(
 
     console = Console(stderr=True)
     try:
-        act, cfg = load_policy(policy)
+        if Path(policy).suffix == ".onnx":
+            act, algo = _onnx_policy(policy)
+        else:
+            act, cfg = load_policy(policy)
+            algo = cfg.algo
     except CheckpointError as exc:
         print(f"hotstick: {exc}", file=sys.stderr)
         return 2
@@ -130,8 +157,8 @@ def eval_main(
                 progress=None if quiet else lambda k: status.update(f"evaluating: {k}/{episodes}"),
             )
     s = summarize(recs)
-    s.update({"policy": str(policy), "scenarios": scenarios, "seed": seed, "algo": cfg.algo, "safety": safety})
-    print(markdown_table(s, f"{cfg.algo} on {scenarios} (seed {seed}{', safety layer on' if safety else ''})"))
+    s.update({"policy": str(policy), "scenarios": scenarios, "seed": seed, "algo": algo, "safety": safety})
+    print(markdown_table(s, f"{algo} on {scenarios} (seed {seed}{', safety layer on' if safety else ''})"))
     if json_out:
         atomic_write_text(json_out, json.dumps(s, indent=1))
     return 0

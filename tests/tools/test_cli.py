@@ -71,3 +71,15 @@ def test_list_and_envelope(capsys):
     assert "liveline-10kv" in capsys.readouterr().out
     assert main(["scenarios", "envelope", "--family", "liveline"]) == 0
     assert json.loads(capsys.readouterr().out)["voltages_kv"] == [10.0, 20.0, 35.0]
+
+
+def test_eval_takes_an_onnx_artifact_with_the_safety_layer_on(tmp_path):
+    from tools.shipped import shipped_policy
+
+    out = tmp_path / "eval.json"
+    args = ["eval", "--policy", str(shipped_policy("paper")), "--scenarios", "paper", "--episodes", "2"]
+    assert main([*args, "--safety", "on", "--seed", "5", "--json", str(out), "--quiet"]) == 0
+    r = json.loads(out.read_text())
+    assert r["episodes"] == 2 and r["safety"] and r["algo"] == "per-ddpg"
+    assert r["collision_rate"] == 0.0  # with the layer in the loop nothing is touched or entered
+    assert abs(r["success_rate"] + r["collision_rate"] + r["incomplete_rate"] - 1.0) < 1e-9
