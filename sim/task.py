@@ -23,7 +23,7 @@ from dm_env import specs
 
 from core.kinematics import Kinematics
 from core.observation import LAYOUT, N_ARM, ObservationBuilder
-from core.robot import DQ_MAX_RAD_S, N_JOINTS, RobotDescription
+from core.robot import DDQ_MAX_RAD_S2, DQ_MAX_RAD_S, N_JOINTS, RobotDescription
 from core.scenario import Episode, Scenario
 from core.scene import SceneGeometry
 from sim.episodes import EpisodeSource
@@ -88,6 +88,11 @@ class TaskConfig:
     time_limit_s: float = 10.0
     """An episode not finished by then is incomplete (200 policy steps)."""
     success_tolerance_m: float = 0.05
+    acceleration_limited: bool = True
+    """The applied velocity command changes by at most one control period of the joints' acceleration
+    limits per step (what the safety layer's smoothing allows a controller to send). Without it a
+    policy learns accelerations the UR10 cannot make: the paper policy trained so reached 92.5 % of 40
+    episodes alone and 7.5 % with this limit (85 % collisions)."""
     """Tip within this distance of the target is success."""
     sim2real: SimToReal = field(default_factory=SimToReal)
     reward: RewardConfig = field(default_factory=RewardConfig)
@@ -198,9 +203,13 @@ class LiveLineReach(base.Task):
         a = np.asarray(action, dtype=float)
         # A non-finite action is treated as "stop": the simulator never passes NaN to the drives.
         command = np.where(np.isfinite(a), np.clip(a, -1.0, 1.0), 0.0) * DQ_MAX_RAD_S
-        self._last_command = command
+        self._last_command = command  # the pending command (with the action delay, part of the state)
         self._queue.append(command)
-        physics.data.ctrl[:] = self._queue.popleft()
+        applied = self._queue.popleft()
+        if self.config.acceleration_limited:
+            step = DDQ_MAX_RAD_S2 * self.config.control_timestep_s
+            applied = np.clip(applied, physics.data.ctrl - step, physics.data.ctrl + step)
+        physics.data.ctrl[:] = applied
 
     def after_step(self, physics: mujoco.Physics) -> None:
         self._evaluate(physics)

@@ -109,6 +109,25 @@ def test_action_delay_of_one_step():
     assert np.all(env.physics.data.ctrl > 0)
 
 
+def test_applied_command_is_acceleration_limited():
+    from core.robot import DDQ_MAX_RAD_S2, DQ_MAX_RAD_S
+
+    env = make_env(FixedEpisode(default_scenario("paper"), 0), TaskConfig(sim2real=NO_RANDOMIZATION), seed=0)
+    env.reset()
+    step = DDQ_MAX_RAD_S2 * env.task.config.control_timestep_s
+    for k in range(1, 4):  # full speed asked at once: the command ramps at the acceleration limit
+        env.step(np.ones(6))
+        assert np.allclose(env.physics.data.ctrl, np.minimum(k * step, DQ_MAX_RAD_S))
+    free = make_env(
+        FixedEpisode(default_scenario("paper"), 0),
+        TaskConfig(sim2real=NO_RANDOMIZATION, acceleration_limited=False),
+        seed=0,
+    )
+    free.reset()
+    free.step(np.ones(6))
+    assert np.allclose(free.physics.data.ctrl, DQ_MAX_RAD_S)
+
+
 def test_nan_action_stops_the_drives():
     env = make_env(FixedEpisode(default_scenario("paper"), 0), TaskConfig(sim2real=NO_RANDOMIZATION), seed=0)
     env.reset()
