@@ -216,7 +216,7 @@ class Controller:
                 self.success = True
                 self.state = ControllerState.STOPPING
                 self.layer.brake("target reached")
-            r = self.layer.step(v_nom if self.state == ControllerState.RUNNING else np.zeros(N_JOINTS))
+            r = self.layer.step(v_nom if self.state == ControllerState.RUNNING else np.zeros(N_JOINTS), q, dq)
             if r.braking and self.state == ControllerState.RUNNING:
                 self.state = ControllerState.STOPPING
                 self.stops.append(Stop(self.cycle, r.cause))

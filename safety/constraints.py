@@ -7,7 +7,7 @@ symbolically and compiled once per scene shape. Each row i has a required minimu
 - conductive arm capsule to each energized conductor: MAD + position uncertainty + margin;
 - arm capsule and tool to each obstacle, the tool to every conductor but its target, the links past
   the elbow to the ground: the contact margin;
-- the tool to its target conductor: no constraint (the tool works on its conductor).
+- the tool to its target conductor: touching allowed, pushing into it not (`target_touch_m`).
 """
 
 from __future__ import annotations
@@ -114,6 +114,7 @@ class ClearanceRows:
         clearance_m: float,
         contact_margin_m: float,
         target_conductor: int = -1,
+        target_touch_m: float = 0.0,
     ) -> None:
         self.kin, self.scene = kinematics, scene
         nc, h = scene.n_conductors, scene.n_conductors + len(scene.obstacle_names)
@@ -138,6 +139,11 @@ class ClearanceRows:
                         d_min[r] = clearance_m
                     elif j != target_conductor:
                         d_min[r] = contact_margin_m
+                    elif kinematics.tool_params[0] > 0:
+                        # The tool may touch its conductor but not push into it: a blocked tool with
+                        # its setpoints running on makes the drives wrench the arm (seen in
+                        # verify-safety: 1.4 m of tracking error, then the wrist inside the MAD).
+                        d_min[r] = target_touch_m
                 elif i < N_ARM or kinematics.tool_params[0] > 0:
                     d_min[r] = contact_margin_m
         for i in range(N_CAPS):

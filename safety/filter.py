@@ -60,10 +60,14 @@ class SafetyConfig:
     contact_margin_m: float = 0.04
     """Kept by the filter from obstacles, the ground and conductors the tool must not touch (contains
     the tracking budget too)."""
-    tracking_error_m: float = 0.02
+    tracking_error_m: float = 0.03
     """How far any point of the real arm may lag the setpoints sent (the drives' following error, as a
     distance). The monitor checks setpoints, so its thresholds are the MAD + uncertainty + this, and
     this for contact; `hotstick verify-safety` measures the largest deviation and fails above it."""
+    tracking_brake_fraction: float = 0.6
+    """Given the measured positions, the layer brakes once the lag passes this fraction of the budget:
+    free motion lagged by at most 16 mm in the adversarial runs, and a hard stop (the drives at their
+    torque limits) adds ~10 mm before the arm settles."""
     barrier_rate_per_s: float = 2.0
     """gamma: a hazard may be approached at most this many times the distance left per second. At 4 the
     one-cycle acceleration box could not always slow a fast approach in time (QP infeasible, a brake);

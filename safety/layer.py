@@ -84,11 +84,23 @@ class SafetyLayer:
         if not self.braking:
             self.braking, self.cause = True, cause
 
-    def step(self, v_nominal: np.ndarray) -> CycleResult:
+    def step(
+        self, v_nominal: np.ndarray, q_measured: np.ndarray | None = None, dq_measured: np.ndarray | None = None
+    ) -> CycleResult:
+        """One cycle. With the measured joint positions, the arm's lag behind the setpoints is checked
+        against the tracking budget the monitor relies on: beyond it (the arm blocked or pushed, a
+        drive not following) the layer brakes."""
         t0 = time.perf_counter()
         previous = self.smoother.state
         fr: FilterResult | None = None
         mon: MonitorResult | None = None
+        if q_measured is not None and not self.braking:
+            lag = self.monitor.tracking_error(q_measured, previous.q_rad)
+            if not lag <= self.cfg.tracking_brake_fraction * self.cfg.tracking_error_m:
+                # Brake along the stop the monitor verified from the last setpoint: a stop restarted
+                # from the measured state has not been checked (in verify-safety it ran the wrist
+                # into the ground).
+                self.brake(f"tracking error {1000 * lag:.0f} mm (budget {1000 * self.cfg.tracking_error_m:.0f} mm)")
         if not self.braking:
             fr = self.filter.filter(previous.q_rad, v_nominal, self._v_cmd, previous.dq_rad_s, previous.ddq_rad_s2)
             if fr.status == FilterStatus.FALLBACK:

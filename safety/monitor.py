@@ -53,12 +53,14 @@ class Monitor:
         stop_samples: int = 6,
     ) -> None:
         self.cycle_s = cycle_s
+        self._kin = kinematics
         self.rows = ClearanceRows(
             kinematics,
             scene,
             clearance_m=scene.clearance_m + position_uncertainty_m + tracking_error_m,
             contact_margin_m=tracking_error_m,
             target_conductor=target_conductor,
+            target_touch_m=-tracking_error_m,  # the setpoint may lead a touching tool by the budget
         )
         active = np.flatnonzero(self.rows.active)
         self._names = [self.rows.names[int(i)] for i in active]
@@ -105,6 +107,12 @@ class Monitor:
         inp.max_velocity = list(DQ_MAX_RAD_S * 1.01)
         inp.max_acceleration = list(DDQ_MAX_RAD_S2)
         inp.max_jerk = list(DDDQ_MAX_RAD_S3)
+
+    def tracking_error(self, q_measured: np.ndarray, q_setpoint: np.ndarray) -> float:
+        """The largest distance between a capsule point of the measured arm and the same point at the
+        setpoint (nan if the measurement is not finite)."""
+        d = self._kin.points(q_measured) - self._kin.points(q_setpoint)
+        return float(np.sqrt(np.max(np.einsum("ij,ij->i", d, d))))
 
     def check(self, sp: Setpoint, previous: Setpoint) -> MonitorResult:
         q, dq, ddq = sp.q_rad, sp.dq_rad_s, sp.ddq_rad_s2

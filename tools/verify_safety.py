@@ -200,7 +200,7 @@ def run_episode(
         if i % substeps == 0:
             obs = task.get_observation(physics)["observation"]
             v_nom = np.asarray(nominal(obs, i // substeps), float)
-        r = layer.step(v_nom)
+        r = layer.step(v_nom, physics.data.qpos[:N_JOINTS].copy(), physics.data.qvel[:N_JOINTS].copy())
         c.compute_us.append(r.compute_s * 1e6)
         c.interventions += int(r.intervened)
         sp = r.setpoint
