@@ -25,7 +25,7 @@ def run_demo(cfg: Demo) -> int:
 
     from sim.episodes import FixedEpisode
     from sim.render import render_trajectory
-    from sim.task import TaskConfig, make_env
+    from sim.task import NO_RANDOMIZATION, TaskConfig, make_env
     from tools.cli import _scenario_arg
     from tools.hil import hil
     from tools.shipped import shipped_policy
@@ -56,7 +56,7 @@ def run_demo(cfg: Demo) -> int:
         )
     console.print(table)
     tel = np.load(cfg.out / "telemetry-0.npz")
-    env = make_env(FixedEpisode(scenario, 0), TaskConfig(jitter_conductors=False), seed=cfg.seed)
+    env = make_env(FixedEpisode(scenario, 0), TaskConfig(sim2real=NO_RANDOMIZATION), seed=cfg.seed)
     env.reset()
     video = cfg.out / "episode0.mp4"
     render_trajectory(env, tel["q_rad"], video, cycle_s=cycle_s, still_out=cfg.out / "episode0.png")
