@@ -97,11 +97,13 @@ class Controller:
             raise ValueError(f"mode must be 'lockstep' or 'realtime', not {mode!r}")
         self.mode = mode
         self.tolerated_overruns = tolerated_overruns
-        """Realtime: cycles whose work ran past the next cycle's start; one more is a controlled stop."""
+        """Consecutive overrun cycles tolerated; one more is a controlled stop (isolated overruns, a
+        scheduler hiccup on a shared machine, are counted in the report but do not stop the arm)."""
         self.stale_feedback_cycles = stale_feedback_cycles
         """Realtime: feedback older than this many cycles is a controlled stop."""
         self.overruns = 0
         self._t_next = 0.0
+        self._overrun_run = 0
         self._feedback_wait_s = feedback_timeout_s
         self.scenario, self.episode, self.policy, self.master = scenario, episode, policy, master
         self.cycle_s = cycle_s
@@ -142,8 +144,10 @@ class Controller:
         delay = self._t_next - time.perf_counter()
         if delay > 0:
             time.sleep(delay)
+            self._overrun_run = 0
         else:
             self.overruns += 1
+            self._overrun_run += 1
             self._t_next = time.perf_counter()
 
     def _stop(self, cause: str) -> None:
@@ -169,6 +173,7 @@ class Controller:
         t_start = time.perf_counter()
         self._t_next = t_start
         self.overruns = 0
+        self._overrun_run = 0
         for self.cycle in range(n_cycles):
             t0 = time.perf_counter()
             fb = self.master.snapshot()
@@ -190,8 +195,8 @@ class Controller:
                 self._stop("a drive left operation enabled")
             elif self.master.emcy:
                 self._stop(f"EMCY {self.master.emcy[0][1]:#06x} from node {self.master.emcy[0][0]}")
-            elif self.overruns > self.tolerated_overruns:
-                self._stop(f"overruns: {self.overruns} (tolerated {self.tolerated_overruns})")
+            elif self._overrun_run > self.tolerated_overruns:
+                self._stop(f"overruns: {self._overrun_run} in a row (tolerated {self.tolerated_overruns})")
             elif (
                 self.mode == "realtime"
                 and np.nanmax(time.monotonic() - fb.stamp_s) > self.stale_feedback_cycles * self.cycle_s
@@ -223,8 +228,11 @@ class Controller:
             setpoint_q = r.setpoint.q_rad
             last_cmd = r.setpoint.dq_rad_s
             compute_us = (time.perf_counter() - t0) * 1e6
-            if self.mode == "lockstep" and compute_us > self.cycle_s * 1e6:
-                self.overruns += 1  # lockstep has no wall-clock deadline: the cycle's own work is measured
+            if self.mode == "lockstep":
+                # Lockstep has no wall-clock deadline: the cycle's own work is measured.
+                late = compute_us > self.cycle_s * 1e6
+                self.overruns += late
+                self._overrun_run = self._overrun_run + 1 if late else 0
             tel = self.telemetry
             tel.t_s.append(self.cycle * self.cycle_s)
             tel.wall_s.append(t0)

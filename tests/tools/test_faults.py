@@ -38,7 +38,7 @@ CASES = {
     "replay_feedback": ("rejected feedback frame", {"node": 5}),
     "counter_jump": ("rejected feedback frame", {"node": 5}),
     "nan_feedback": ("non-finite feedback", {"node": 2}),
-    "overrun": ("overruns: 11", {"cycles": 15}),
+    "overrun": ("overruns: 11 in a row", {"cycles": 15}),
 }
 
 
