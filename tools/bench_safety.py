@@ -36,11 +36,11 @@ def _stats(t: np.ndarray) -> str:
 
 def _record(episodes: int, seconds: float):
     """Per episode: the layer's scene and start, and each cycle's (q, v_nom, v_prev, dq, ddq)."""
-    from core.robot import DQ_MAX_RAD_S, N_JOINTS
+    from core.robot import N_JOINTS
     from safety.filter import SafetyConfig
     from sim.episodes import FamilyEpisodes
     from sim.task import TaskConfig, make_env
-    from tools.verify_safety import POSITION_GAIN_PER_S, LayerPerScene, _nominal
+    from tools.verify_safety import LayerPerScene, _nominal, drive_to_setpoint
 
     env = make_env(FamilyEpisodes("liveline"), TaskConfig(), seed=7)
     layers = LayerPerScene(SafetyConfig())
@@ -61,10 +61,7 @@ def _record(episodes: int, seconds: float):
             s = layer.smoother.state
             cycles.append((s.q_rad.copy(), v_nom.copy(), layer._v_cmd.copy(), s.dq_rad_s.copy(), s.ddq_rad_s2.copy()))
             r = layer.step(v_nom)
-            q = physics.data.qpos[:N_JOINTS]
-            cmd = r.setpoint.dq_rad_s + POSITION_GAIN_PER_S * (r.setpoint.q_rad - q)
-            physics.data.ctrl[:] = np.clip(cmd, -DQ_MAX_RAD_S, DQ_MAX_RAD_S)
-            physics.step()
+            drive_to_setpoint(physics, r.setpoint)
             if layer.braking:
                 break
         runs.append((layer, q0, cycles))

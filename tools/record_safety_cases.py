@@ -21,11 +21,11 @@ import numpy as np
 
 
 def record(episodes: int, seed: int, seconds: float, per_episode: int = 6) -> dict[str, np.ndarray]:
-    from core.robot import DQ_MAX_RAD_S, N_JOINTS
+    from core.robot import N_JOINTS
     from safety.filter import SafetyConfig
     from sim.episodes import FamilyEpisodes
     from sim.task import TaskConfig, make_env
-    from tools.verify_safety import POSITION_GAIN_PER_S, LayerPerScene, _nominal
+    from tools.verify_safety import LayerPerScene, _nominal, drive_to_setpoint
 
     kinds = ("greedy", "ram", "chatter", "random")
     layers = LayerPerScene(SafetyConfig())
@@ -53,10 +53,7 @@ def record(episodes: int, seed: int, seconds: float, per_episode: int = 6) -> di
             if r.filter is not None:
                 refused = r.monitor is not None and not r.monitor.ok
                 seen.append((refused, layer.filter.last_iterations, -r.filter.min_slack_m, inputs))
-            q = physics.data.qpos[:N_JOINTS]
-            cmd = r.setpoint.dq_rad_s + POSITION_GAIN_PER_S * (r.setpoint.q_rad - q)
-            physics.data.ctrl[:] = np.clip(cmd, -DQ_MAX_RAD_S, DQ_MAX_RAD_S)
-            physics.step()
+            drive_to_setpoint(physics, r.setpoint)
             if layer.braking:
                 break
         picked = {id(c): ("monitor refused", c) for c in seen if c[0]}

@@ -179,6 +179,15 @@ def _nominal(kind: str, rng: np.random.Generator, task, layer: SafetyLayer) -> C
     raise ValueError(kind)
 
 
+def drive_to_setpoint(physics, setpoint) -> None:
+    """One physics step with the drives following `setpoint` as a position loop would: its velocity
+    plus a correction of the following error, within the joints' speed limits."""
+    q = physics.data.qpos[:N_JOINTS]
+    cmd = setpoint.dq_rad_s + POSITION_GAIN_PER_S * (setpoint.q_rad - q)
+    physics.data.ctrl[:] = np.clip(cmd, -DQ_MAX_RAD_S, DQ_MAX_RAD_S)
+    physics.step()
+
+
 def run_episode(
     env, layer_for, nominal_kind: str, rng: np.random.Generator, duration_s: float, policy: Callable | None = None
 ) -> Counts:
@@ -204,9 +213,7 @@ def run_episode(
         c.compute_us.append(r.compute_s * 1e6)
         c.interventions += int(r.intervened)
         sp = r.setpoint
-        q = physics.data.qpos[:N_JOINTS]
-        physics.data.ctrl[:] = np.clip(sp.dq_rad_s + POSITION_GAIN_PER_S * (sp.q_rad - q), -DQ_MAX_RAD_S, DQ_MAX_RAD_S)
-        physics.step()
+        drive_to_setpoint(physics, sp)
         c.physics_steps += 1
         q, dq = physics.data.qpos[:N_JOINTS], physics.data.qvel[:N_JOINTS]
         # The tracking budget is about free motion: while the arm touches anything (in practice the

@@ -56,7 +56,8 @@ def test_render_png(tmp_path, capsys):
 
 
 def test_demo_runs_the_shipped_policy_through_the_hil_harness(tmp_path):
-    # A short episode: the shipped liveline policy over the virtual CAN bus, then rendered.
+    # A short episode (1.5 s of simulated time): the shipped liveline policy over the virtual CAN bus,
+    # then rendered.
     assert main(["demo", "--out", str(tmp_path), "--episodes", "1", "--duration-s", "1.5"]) == 0
     report = json.loads((tmp_path / "report.json").read_text())
     assert report["episodes"] == 1 and report["invariants_ok"]
