@@ -34,7 +34,14 @@ class TrainConfig:
     total_steps: int = 300_000
     """Environment steps to train for."""
     learning_starts: int = 5_000
-    """Steps of uniformly random actions before updates begin (fills the buffer)."""
+    """Steps of warm-up actions (demonstrations or uniformly random) before updates begin."""
+    demo_steps: int = 20_000
+    """Steps at the start driven by the scripted joint-space reach to an inverse-kinematics goal
+    (`sim.scripted`), with exploration noise, instead of uniformly random actions: demonstrations in the
+    replay buffer as in DDPGfD (Vecerik et al. 2017). The scripted reach ignores obstacles (about two
+    thirds of its episodes succeed), so the buffer holds both reaches and collisions from the first
+    update; uniform random actions almost never reach a target. 0 in the paper preset; DQN (discrete
+    actions) always warms up at random."""
     buffer_size: int = 200_000
     """Replay capacity in transitions (the paper's 2e5)."""
     batch_size: int = 128
@@ -94,6 +101,7 @@ PAPER_PRESET: dict[str, Any] = {
     "critic_lr": 1e-3,
     "hidden": (500,),
     "dqn_epsilon": 0.05,
+    "demo_steps": 0,
 }
 
 
@@ -135,6 +143,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         raise ConfigError(f"gamma = {cfg.gamma}: must be in (0, 1)")
     if not 0 < cfg.tau <= 1:
         raise ConfigError(f"tau = {cfg.tau}: must be in (0, 1]")
+    if cfg.demo_steps < 0:
+        raise ConfigError(f"demo_steps = {cfg.demo_steps}: must be at least 0")
     if cfg.updates_per_step <= 0:
         raise ConfigError(f"updates_per_step = {cfg.updates_per_step}: must be positive")
     if not cfg.hidden or min(cfg.hidden) < 1:

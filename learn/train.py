@@ -33,6 +33,7 @@ from learn.config import TrainConfig, apply_preset, from_jsonable, to_jsonable, 
 from learn.evaluate import run_episodes, summarize
 from learn.replay import make_replay
 from sim.episodes import FamilyEpisodes, FixedEpisode, default_scenario
+from sim.scripted import ScriptedReach
 from sim.task import Outcome, TaskConfig, make_env
 
 
@@ -194,14 +195,25 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
     t0 = time.perf_counter()
     last_report = 0.0
     recent = deque(maxlen=50)
+
+    def demonstrator():
+        """The scripted reach for a new episode while demonstrations last (None after, and for DQN)."""
+        if cfg.algo == "dqn" or counters["global_step"] >= cfg.demo_steps:
+            return None
+        demo = ScriptedReach(env.task.scenario, env.task.episode, seed=counters["episode"])
+        return demo if demo.has_goal else None
+
     ts = env.reset()
     obs = ts.observation["observation"]
+    demo = demonstrator()
     seen: list[np.ndarray] = [obs]
     ep_return, ep_len = 0.0, 0
     update_debt = 0.0
     while counters["global_step"] < cfg.total_steps:
         step = counters["global_step"]
-        if step < cfg.learning_starts and cfg.algo == "dqn":
+        if demo is not None:
+            action = np.clip(demo(obs) + rng.normal(scale=cfg.exploration_noise, size=6), -1.0, 1.0)
+        elif step < cfg.learning_starts and cfg.algo == "dqn":
             action = agent.q.actions[rng.integers(agent.n_actions)].numpy().copy()
         elif step < cfg.learning_starts:
             action = rng.uniform(-1, 1, 6)
@@ -243,6 +255,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
                 evaluate_now(cfg, agent, task_config, counters, logs, t0, progress)
             ts = env.reset()
             obs = ts.observation["observation"]
+            demo = demonstrator()
             ep_return, ep_len = 0.0, 0
 
         if counters["global_step"] >= cfg.learning_starts:

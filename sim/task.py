@@ -151,6 +151,11 @@ class LiveLineReach(base.Task):
         self._friction0 = model.dof_frictionloss.copy()
         self._scenario = scenario
 
+    @property
+    def scenario(self) -> Scenario | None:
+        """The scenario of the current episode."""
+        return self._scenario
+
     # -- dm_control Task interface -----------------------------------------------------------
     def action_spec(self, physics: mujoco.Physics) -> specs.BoundedArray:
         return specs.BoundedArray((N_JOINTS,), np.float64, -1.0, 1.0, name="joint_velocity_normalized")
@@ -203,13 +208,16 @@ class LiveLineReach(base.Task):
         a = np.asarray(action, dtype=float)
         # A non-finite action is treated as "stop": the simulator never passes NaN to the drives.
         command = np.where(np.isfinite(a), np.clip(a, -1.0, 1.0), 0.0) * DQ_MAX_RAD_S
-        self._last_command = command  # the pending command (with the action delay, part of the state)
         self._queue.append(command)
         applied = self._queue.popleft()
         if self.config.acceleration_limited:
             step = DDQ_MAX_RAD_S2 * self.config.control_timestep_s
             applied = np.clip(applied, physics.data.ctrl - step, physics.data.ctrl + step)
         physics.data.ctrl[:] = applied
+        # The observation carries what the drives were sent, as the controller's does (its smoothed
+        # setpoint velocity): with the acceleration limit that command is part of the state, and the
+        # policy's own last output is not what the arm does.
+        self._last_command = applied.copy()
 
     def after_step(self, physics: mujoco.Physics) -> None:
         self._evaluate(physics)

@@ -154,7 +154,7 @@ class Render:
         def factory(task):
             if self.policy == "hold":
                 return lambda obs: np.zeros(6)
-            p = ScriptedReach(task._scenario, task.episode, seed=self.seed)
+            p = ScriptedReach(task.scenario, task.episode, seed=self.seed)
             if not p.has_goal:
                 print("note: no inverse-kinematics goal found for this episode; the arm holds still")
             return p

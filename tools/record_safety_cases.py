@@ -41,7 +41,7 @@ def record(episodes: int, seed: int, seconds: float, per_episode: int = 6) -> di
         layer.rearm(physics.data.qpos[:N_JOINTS].copy())
         nominal = _nominal(kinds[(e // 2) % len(kinds)], rng, task, layer)
         substeps = round(task.config.control_timestep_s / physics.timestep())
-        scenes.append(json.dumps(task._scenario.to_dict()))
+        scenes.append(json.dumps(task.scenario.to_dict()))
         seen = []
         v_nom = np.zeros(N_JOINTS)
         for i in range(int(seconds / physics.timestep())):

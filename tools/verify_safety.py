@@ -121,8 +121,8 @@ class LayerPerScene:
         self.layer: SafetyLayer | None = None
 
     def __call__(self, task) -> SafetyLayer:
-        if self.scenario is not task._scenario or self.target != task._target_conductor:
-            sc = task._scenario
+        if self.scenario is not task.scenario or self.target != task._target_conductor:
+            sc = task.scenario
             self.scenario, self.target = sc, task._target_conductor
             self.layer = SafetyLayer(
                 task._kin,

@@ -48,6 +48,19 @@ def test_a_short_run_writes_everything(tmp_path, algo):
     assert ck["replay"]["storage/size"] == 500
 
 
+def test_warm_up_episodes_are_scripted_demonstrations(tmp_path):
+    # Demonstrations reach targets; uniformly random warm-up actions on the same episodes almost never do.
+    demo = train(_cfg(tmp_path / "demo", total_steps=1500, learning_starts=1500, demo_steps=1500))
+    rand = train(_cfg(tmp_path / "rand", total_steps=1500, learning_starts=1500, demo_steps=0))
+
+    def successes(run: Path) -> int:
+        with (run / "progress.csv").open() as f:
+            return sum(r["outcome"] == "success" for r in csv.DictReader(f))
+
+    assert successes(demo) >= 5
+    assert successes(demo) > 3 * successes(rand)
+
+
 def test_same_seed_same_weights(tmp_path):
     a = train(_cfg(tmp_path / "a"))
     b = train(_cfg(tmp_path / "b"))

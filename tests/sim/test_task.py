@@ -128,6 +128,20 @@ def test_applied_command_is_acceleration_limited():
     assert np.allclose(free.physics.data.ctrl, DQ_MAX_RAD_S)
 
 
+def test_observation_carries_the_command_sent_to_the_drives():
+    from core.observation import SLICES
+    from core.robot import DQ_MAX_RAD_S
+
+    env = make_env(FixedEpisode(default_scenario("paper"), 0), TaskConfig(sim2real=NO_RANDOMIZATION), seed=0)
+    env.reset()
+    for _ in range(3):
+        ts = env.step(np.ones(6))
+        sent = ts.observation["observation"][SLICES["last_command_rad_s"]]
+        # The ramped command the drives run, not the policy's full-speed request.
+        np.testing.assert_allclose(sent, env.physics.data.ctrl, atol=1e-6)
+        assert np.all(sent < 0.5 * DQ_MAX_RAD_S)
+
+
 def test_nan_action_stops_the_drives():
     env = make_env(FixedEpisode(default_scenario("paper"), 0), TaskConfig(sim2real=NO_RANDOMIZATION), seed=0)
     env.reset()
