@@ -288,11 +288,15 @@ class VerifySafety:
     policy: Path | None = None
     """Also run a trained policy (ONNX) through the layer."""
     json: Path | None = None
+    """Report file. Finished chunks of episodes are kept beside it (REPORT.parts/): the same command
+    run again resumes a killed verification, and a larger --episodes extends a finished one."""
+    workers: int = 1
+    """Processes running chunks of episodes in parallel."""
 
     def run(self) -> int:
         from tools.verify_safety import main as verify
 
-        return verify(self.episodes, self.scenarios, self.seed, self.duration_s, self.policy, self.json)
+        return verify(self.episodes, self.scenarios, self.seed, self.duration_s, self.policy, self.json, self.workers)
 
 
 @dataclass

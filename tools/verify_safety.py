@@ -42,6 +42,23 @@ from sim.task import TaskConfig, make_env
 POLICIES = ("random", "greedy", "ram", "limits", "chatter")
 CONTACT_SETTLE_STEPS = 50  # physics steps after a contact before tracking is measured again
 POSITION_GAIN_PER_S = 30.0  # drive position loop: velocity correction per radian of following error
+HIST_US = 20_000  # compute-time histogram range
+
+
+_SUMMED = (
+    "episodes",
+    "physics_steps",
+    "clearance_violations",
+    "collisions",
+    "limit_violations",
+    "episodes_with_failure",
+    "interventions",
+    "brakes",
+    "successes",
+    "tracking_exceeded",
+    "contact_steps",
+)
+_SCALARS = (*_SUMMED, "min_clearance_m", "max_tracking_error_m", "compute_max_us")
 
 
 @dataclass
@@ -62,28 +79,40 @@ class Counts:
     """Physics steps at which that distance passed the layer's tracking budget."""
     contact_steps: int = 0
     """Physics steps with any contact (tracking is not measured there; a forbidden contact is a collision)."""
-    compute_us: list[float] = field(default_factory=list)
+    compute_hist: np.ndarray = field(default_factory=lambda: np.zeros(HIST_US + 1, np.int64))
+    """Layer compute time per cycle in whole microseconds (the last bin holds everything longer)."""
+    compute_max_us: float = 0.0
     brake_causes: Counter = field(default_factory=Counter)
 
+    def add_compute(self, us: float) -> None:
+        self.compute_hist[min(HIST_US, int(us))] += 1
+        self.compute_max_us = max(self.compute_max_us, us)
+
     def add(self, other: Counts) -> None:
-        for k in (
-            "episodes",
-            "physics_steps",
-            "clearance_violations",
-            "collisions",
-            "limit_violations",
-            "episodes_with_failure",
-            "interventions",
-            "brakes",
-            "successes",
-            "tracking_exceeded",
-            "contact_steps",
-        ):
+        for k in _SUMMED:
             setattr(self, k, getattr(self, k) + getattr(other, k))
         self.min_clearance_m = min(self.min_clearance_m, other.min_clearance_m)
         self.max_tracking_error_m = max(self.max_tracking_error_m, other.max_tracking_error_m)
         self.brake_causes.update(other.brake_causes)
-        self.compute_us += other.compute_us
+        self.compute_hist += other.compute_hist
+        self.compute_max_us = max(self.compute_max_us, other.compute_max_us)
+
+    def to_dict(self) -> dict:
+        d = {k: getattr(self, k) for k in _SCALARS}
+        d["min_clearance_m"] = None if math.isinf(self.min_clearance_m) else self.min_clearance_m
+        nz = np.flatnonzero(self.compute_hist)
+        d["compute_hist"] = {str(int(i)): int(self.compute_hist[i]) for i in nz}
+        d["brake_causes"] = dict(self.brake_causes)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Counts:
+        c = cls(**{k: d[k] for k in _SCALARS if k != "min_clearance_m"})
+        c.min_clearance_m = math.inf if d["min_clearance_m"] is None else d["min_clearance_m"]
+        for i, v in d["compute_hist"].items():
+            c.compute_hist[int(i)] = v
+        c.brake_causes = Counter(d["brake_causes"])
+        return c
 
     def report(self) -> dict:
         n = max(1, self.episodes)
@@ -100,7 +129,7 @@ class Counts:
             "intervention_rate": self.interventions / max(1, self.physics_steps),
             "brakes": self.brakes,
             "success_rate": self.successes / n,
-            "cycle_compute_us": _percentiles(self.compute_us),
+            "cycle_compute_us": _hist_percentiles(self.compute_hist, self.compute_max_us),
             "max_tracking_error_m": self.max_tracking_error_m,
             "tracking_exceeded": self.tracking_exceeded,
             "contact_steps": self.contact_steps,
@@ -134,11 +163,14 @@ class LayerPerScene:
         return self.layer
 
 
-def _percentiles(xs: list[float]) -> dict:
-    if not xs:
+def _hist_percentiles(hist: np.ndarray, max_us: float) -> dict:
+    """Median and p99 from a 1 us histogram (exact to the microsecond), and the maximum."""
+    n = int(hist.sum())
+    if n == 0:
         return {}
-    a = np.asarray(xs)
-    return {"p50": float(np.median(a)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+    cum = np.cumsum(hist)
+    p50, p99 = (float(np.searchsorted(cum, q * n)) for q in (0.5, 0.99))
+    return {"p50": p50, "p99": p99, "max": max_us}
 
 
 def _nominal(kind: str, rng: np.random.Generator, task, layer: SafetyLayer) -> Callable[[np.ndarray, int], np.ndarray]:
@@ -210,7 +242,7 @@ def run_episode(
             obs = task.get_observation(physics)["observation"]
             v_nom = np.asarray(nominal(obs, i // substeps), float)
         r = layer.step(v_nom, physics.data.qpos[:N_JOINTS].copy(), physics.data.qvel[:N_JOINTS].copy())
-        c.compute_us.append(r.compute_s * 1e6)
+        c.add_compute(r.compute_s * 1e6)
         c.interventions += int(r.intervened)
         sp = r.setpoint
         drive_to_setpoint(physics, sp)
@@ -249,16 +281,19 @@ def run_episode(
     return c
 
 
-def verify(
-    episodes: int,
-    families: tuple[str, ...],
-    seed: int,
-    duration_s: float,
-    policy_path: Path | None,
-    progress: Callable[[str, int, int], None] | None = None,
-) -> dict:
-    from core.kinematics import Kinematics  # noqa: F401  (keeps the import table readable: tools may use all)
+CHUNK_EPISODES = 25
+"""Episodes per chunk: the unit of parallel work and of resumption (one small JSON file each)."""
 
+
+def _chunk_episodes(total: int, chunk: int, size: int) -> int:
+    return max(0, min(size, total - chunk * size))
+
+
+def run_chunk(
+    chunk: int, n: int, families: tuple[str, ...], seed: int, duration_s: float, policy_path: Path | None, size: int
+) -> dict:
+    """Episodes `chunk * size ...` of a verification: a fresh env and RNG seeded by (seed, chunk), so a
+    chunk gives the same counts whether it runs alone, in a worker, or after a restart."""
     kinds = list(POLICIES) + (["trained"] if policy_path else [])
     trained = None
     if policy_path is not None:
@@ -266,24 +301,98 @@ def verify(
 
         onnx = OnnxPolicy(policy_path)
         trained = lambda obs, k: onnx.infer(obs).action_rad_s.astype(float)  # noqa: E731
+    family = families[chunk % len(families)]
+    ss = np.random.SeedSequence([seed, chunk])
+    env_seed, rng_seed = ss.generate_state(2)
+    env = make_env(FamilyEpisodes(family), TaskConfig(), seed=int(env_seed))
+    rng = np.random.default_rng(int(rng_seed))
+    layer_for = LayerPerScene(SafetyConfig())
+    per = {k: Counts() for k in kinds}
+    for e in range(n):
+        kind = kinds[(chunk * size + e) % len(kinds)]
+        per[kind].add(run_episode(env, layer_for, kind, rng, duration_s, trained if kind == "trained" else None))
+    return {"chunk": chunk, "episodes": n, "family": family, "per_policy": {k: c.to_dict() for k, c in per.items()}}
+
+
+def verify(
+    episodes: int,
+    families: tuple[str, ...],
+    seed: int,
+    duration_s: float,
+    policy_path: Path | None,
+    progress: Callable[[str, int, int], None] | None = None,
+    workers: int = 1,
+    parts_dir: Path | None = None,
+    chunk_size: int = CHUNK_EPISODES,
+) -> dict:
+    """Run (or resume) a verification of `episodes` episodes in chunks; merge the counts.
+
+    With `parts_dir`, each finished chunk is written there atomically and reused by a later call with
+    the same families, seed, duration and policy: a killed run resumes, and a larger `episodes`
+    extends a smaller run. A folder from a different set-up is refused rather than mixed in."""
+    meta = {
+        "families": list(families),
+        "seed": seed,
+        "duration_s": duration_s,
+        "policy_sha256": _sha256(policy_path) if policy_path else None,
+        "chunk_size": chunk_size,
+    }
+    done: dict[int, dict] = {}
+    if parts_dir is not None:
+        parts_dir.mkdir(parents=True, exist_ok=True)
+        meta_path = parts_dir / "meta.json"
+        if meta_path.exists():
+            old = json.loads(meta_path.read_text())
+            if old != meta:
+                diff = ", ".join(f"{k} {old.get(k)!r} -> {meta[k]!r}" for k in meta if old.get(k) != meta[k])
+                raise ValueError(
+                    f"{parts_dir} holds chunks of a different verification ({diff}); remove it or use another --json"
+                )
+        else:
+            atomic_write_text(meta_path, json.dumps(meta, indent=1))
+        for f in sorted(parts_dir.glob("chunk-*.json")):
+            part = json.loads(f.read_text())
+            if part["episodes"] == _chunk_episodes(episodes, part["chunk"], chunk_size):
+                done[part["chunk"]] = part
+    n_chunks = math.ceil(episodes / chunk_size)
+    todo = [k for k in range(n_chunks) if k not in done]
+    finished = sum(p["episodes"] for k, p in done.items() if k < n_chunks)
+    if progress and done:
+        progress("resumed", finished, episodes)
+
+    def keep(part: dict) -> None:
+        nonlocal finished
+        done[part["chunk"]] = part
+        if parts_dir is not None:
+            atomic_write_text(parts_dir / f"chunk-{part['chunk']:05d}.json", json.dumps(part))
+        finished += part["episodes"]
+        if progress:
+            progress(part["family"], finished, episodes)
+
+    args = [
+        (k, _chunk_episodes(episodes, k, chunk_size), families, seed, duration_s, policy_path, chunk_size) for k in todo
+    ]
+    if workers <= 1:
+        for a in args:
+            keep(run_chunk(*a))
+    else:
+        import concurrent.futures
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")  # no MuJoCo or ONNX state inherited from the parent
+        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+            for fut in concurrent.futures.as_completed([pool.submit(run_chunk, *a) for a in args]):
+                keep(fut.result())
+
+    kinds = list(POLICIES) + (["trained"] if policy_path else [])
     per = {k: Counts() for k in kinds}
     total = Counts()
-    cfg = SafetyConfig()
-    layer_for = LayerPerScene(cfg)
-
-    rng = np.random.default_rng(seed)
-    done = 0
-    for fam_i, family in enumerate(families):
-        env = make_env(FamilyEpisodes(family), TaskConfig(), seed=seed + fam_i)
-        n_fam = episodes // len(families) + (1 if fam_i < episodes % len(families) else 0)
-        for e in range(n_fam):
-            kind = kinds[e % len(kinds)]
-            c = run_episode(env, layer_for, kind, rng, duration_s, trained if kind == "trained" else None)
+    for k in range(n_chunks):
+        for kind, d in done[k]["per_policy"].items():
+            c = Counts.from_dict(d)
             per[kind].add(c)
             total.add(c)
-            done += 1
-            if progress:
-                progress(kind, done, episodes)
+    cfg = SafetyConfig()
     report = total.report()
     report["families"] = list(families)
     report["seed"] = seed
@@ -299,16 +408,43 @@ def verify(
     return report
 
 
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
 def main(
-    episodes: int, families: tuple[str, ...], seed: int, duration_s: float, policy: Path | None, json_out: Path | None
+    episodes: int,
+    families: tuple[str, ...],
+    seed: int,
+    duration_s: float,
+    policy: Path | None,
+    json_out: Path | None,
+    workers: int = 1,
 ) -> int:
     t0 = time.time()
+    start: list[int] = []
 
     def progress(kind: str, done: int, total: int) -> None:
-        if done % max(1, total // 20) == 0 or done == total:
-            print(f"  {done}/{total} episodes ({time.time() - t0:.0f} s)", file=sys.stderr, flush=True)
+        if kind == "resumed":
+            start.append(done)
+            print(f"  resuming: {done}/{total} episodes already verified", file=sys.stderr, flush=True)
+            return
+        new = done - (start[0] if start else 0)
+        eta = (time.time() - t0) / max(1, new) * (total - done)
+        print(
+            f"  {done}/{total} episodes ({time.time() - t0:.0f} s, about {eta / 60:.0f} min left)",
+            file=sys.stderr,
+            flush=True,
+        )
 
-    r = verify(episodes, families, seed, duration_s, policy, progress)
+    parts = json_out.with_name(json_out.name + ".parts") if json_out else None
+    try:
+        r = verify(episodes, families, seed, duration_s, policy, progress, workers=workers, parts_dir=parts)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     if json_out:
         atomic_write_text(json_out, json.dumps(r, indent=1))
     print(

@@ -4,9 +4,10 @@ from tools.cli import main
 
 
 def test_adversarial_episodes_through_the_layer_break_nothing(tmp_path, capsys):
+    # The CI-sized run: 200 adversarial episodes of 0.3 s across both families, in two worker processes.
     out = tmp_path / "report.json"
-    args = ["verify-safety", "--episodes", "10", "--duration-s", "0.6", "--seed", "3", "--json", str(out)]
-    assert main(args) == 0  # 0.6 s of simulated time per episode
+    args = ["verify-safety", "--episodes", "200", "--duration-s", "0.3", "--seed", "3", "--json", str(out)]
+    assert main([*args, "--workers", "2"]) == 0
     r = json.loads(out.read_text())
     for key in (
         "episodes",
@@ -18,7 +19,39 @@ def test_adversarial_episodes_through_the_layer_break_nothing(tmp_path, capsys):
         "per_policy",
     ):
         assert key in r
-    assert r["episodes"] == 10 and r["physics_steps"] == 10 * 300
+    assert r["episodes"] == 200 and r["physics_steps"] == 200 * 150
     assert r["clearance_violations"] == r["collisions"] == r["limit_violations"] == 0
     assert set(r["per_policy"]) == {"random", "greedy", "ram", "limits", "chatter"}
-    assert r["failure_rate_upper_95"] == 3 / 10
+    assert r["failure_rate_upper_95"] == 3 / 200
+    assert all(v["episodes"] == 40 for v in r["per_policy"].values())
+    assert len(list((tmp_path / "report.json.parts").glob("chunk-*.json"))) == 8
+
+
+def _counts(r: dict) -> dict:
+    keys = ("episodes", "physics_steps", "clearance_violations", "collisions", "limit_violations", "interventions")
+    return {k: r.get(k) for k in keys} | {"min": r["min_clearance_m"], "brakes": r["brakes"]}
+
+
+def test_a_verification_resumes_and_extends_from_its_chunks(tmp_path):
+    from tools.verify_safety import verify
+
+    kw = dict(families=("paper", "liveline"), seed=5, duration_s=0.2, policy_path=None, chunk_size=2)
+    parts = tmp_path / "r.json.parts"
+    first = verify(3, parts_dir=parts, **kw)  # chunks 0 (2 episodes) and 1 (1 episode)
+    assert sorted(p.name for p in parts.glob("chunk-*.json")) == ["chunk-00000.json", "chunk-00001.json"]
+    seen = []
+    extended = verify(5, parts_dir=parts, progress=lambda kind, done, total: seen.append((kind, done)), **kw)
+    assert seen[0] == ("resumed", 2)  # chunk 0 reused; chunk 1 had too few episodes and ran again
+    fresh = verify(5, parts_dir=tmp_path / "fresh.parts", **kw)
+    assert _counts(extended) == _counts(fresh)
+    assert extended["episodes"] == 5 and first["episodes"] == 3
+    assert extended["physics_steps"] == 5 * 100
+
+
+def test_chunks_of_a_different_verification_are_refused(tmp_path, capsys):
+    out = tmp_path / "r.json"
+    base = ["verify-safety", "--episodes", "1", "--duration-s", "0.1", "--json", str(out)]
+    assert main([*base, "--seed", "1"]) == 0
+    assert main([*base, "--seed", "2"]) == 2
+    err = capsys.readouterr().err
+    assert "different verification" in err and "seed 1 -> 2" in err
