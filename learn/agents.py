@@ -63,6 +63,7 @@ class DDPGAgent:
         target_noise: float = 0.0,
         target_noise_clip: float = 0.5,
         policy_delay: int = 1,
+        bc_weight: float = 0.0,
     ) -> None:
         self.actor = Actor(obs_size, hidden)
         self.critic = Critic(obs_size, hidden)
@@ -81,6 +82,7 @@ class DDPGAgent:
         self.gamma, self.tau, self.noise_std = gamma, tau, noise_std
         self.target_noise, self.target_noise_clip = target_noise, target_noise_clip
         self.policy_delay = max(1, int(policy_delay))
+        self.bc_weight = bc_weight
         self._n_updates = 0
 
     def observe(self, obs: np.ndarray) -> None:
@@ -95,7 +97,14 @@ class DDPGAgent:
             a = a + rng.normal(scale=self.noise_std, size=a.shape)
         return np.clip(a, -1.0, 1.0)
 
-    def update(self, batch: Batch) -> tuple[dict[str, float], np.ndarray]:
+    def update(self, batch: Batch, demos: Batch | None = None) -> tuple[dict[str, float], np.ndarray]:
+        """One critic step (and an actor step every `policy_delay`); the TD errors of `batch`.
+
+        With `demos` (transitions of the scripted reach) and `bc_weight` > 0, the actor step also pulls
+        the policy toward the demonstrated action where the critic rates that action higher than the
+        policy's own (the Q-filter of Nair et al. 2018), scaled by mean |Q| as in TD3+BC (Fujimoto and
+        Gu 2021) so the weight does not depend on the reward scale. Once the policy beats the
+        demonstrations the filter turns the term off by itself."""
         obs, act, rew = _t(batch.obs), _t(batch.action), _t(batch.reward)
         nxt, done, w = _t(batch.next_obs), _t(batch.done), _t(batch.weights)
         with torch.no_grad():
@@ -120,7 +129,16 @@ class DDPGAgent:
 
         if self._n_updates % self.policy_delay == 0:
             self.critic.requires_grad_(False)  # the actor step needs dQ/da, not the critic's own gradients
-            actor_loss = -self.critic(obs, self.actor.normalized(obs)).mean()
+            q_pi = self.critic(obs, self.actor.normalized(obs))
+            actor_loss = -q_pi.mean()
+            if demos is not None and self.bc_weight > 0:
+                d_obs, d_act = _t(demos.obs), _t(demos.action)
+                d_pi = self.actor.normalized(d_obs)
+                with torch.no_grad():
+                    better = (self.critic(d_obs, d_act) > self.critic(d_obs, d_pi)).float()
+                bc = (better * (d_pi - d_act).pow(2).sum(-1)).mean()
+                actor_loss = actor_loss + self.bc_weight * q_pi.abs().mean().detach() * bc
+                stats["bc_loss"], stats["bc_kept"] = bc.item(), better.mean().item()
             self.actor_opt.zero_grad(set_to_none=True)
             actor_loss.backward()
             self.actor_opt.step()

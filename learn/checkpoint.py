@@ -68,6 +68,7 @@ def save_checkpoint(
     optimizers: dict[str, torch.optim.Optimizer],
     replay: dict[str, np.ndarray] | None,
     rng: dict[str, Any] | None,
+    demos: dict[str, np.ndarray] | None = None,
 ) -> None:
     payload = {
         "format": FORMAT,
@@ -79,6 +80,7 @@ def save_checkpoint(
         "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
         "replay": _to_tensors(replay) if replay is not None else {},
         "rng": rng or {},
+        "demos": _to_tensors(demos) if demos is not None else {},
     }
     buf = io.BytesIO()
     torch.save(payload, buf)
@@ -108,4 +110,5 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
         raise CheckpointError(f"{path}: robot {payload['robot_id']!r}, this build is {ROBOT_ID!r}")
     payload["config"] = json.loads(payload["config"])
     payload["replay"] = _to_numpy(payload["replay"])
+    payload["demos"] = _to_numpy(payload["demos"]) if payload.get("demos") else None
     return payload

@@ -42,6 +42,12 @@ class TrainConfig:
     thirds of its episodes succeed), so the buffer holds both reaches and collisions from the first
     update; uniform random actions almost never reach a target. 0 in the paper preset; DQN (discrete
     actions) always warms up at random."""
+    demo_bc_weight: float = 0.4
+    """Weight of the Q-filtered behaviour-cloning term toward the demonstrations, times mean |Q|
+    (TD3+BC's alpha = 2.5 is a weight of 0.4); the demonstrations are kept apart for the whole run.
+    0 turns it off."""
+    demo_batch_size: int = 64
+    """Demonstration transitions per actor update for that term."""
     buffer_size: int = 200_000
     """Replay capacity in transitions (the paper's 2e5)."""
     batch_size: int = 128
@@ -102,6 +108,7 @@ PAPER_PRESET: dict[str, Any] = {
     "hidden": (500,),
     "dqn_epsilon": 0.05,
     "demo_steps": 0,
+    "demo_bc_weight": 0.0,
 }
 
 
@@ -145,6 +152,10 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         raise ConfigError(f"tau = {cfg.tau}: must be in (0, 1]")
     if cfg.demo_steps < 0:
         raise ConfigError(f"demo_steps = {cfg.demo_steps}: must be at least 0")
+    if cfg.demo_bc_weight < 0 or cfg.demo_batch_size < 1:
+        raise ConfigError(
+            f"demo_bc_weight must be >= 0 and demo_batch_size >= 1 ({cfg.demo_bc_weight}, {cfg.demo_batch_size})"
+        )
     if cfg.updates_per_step <= 0:
         raise ConfigError(f"updates_per_step = {cfg.updates_per_step}: must be positive")
     if not cfg.hidden or min(cfg.hidden) < 1:

@@ -69,7 +69,12 @@ def make_agent(cfg: TrainConfig):
         twin_critics=cfg.twin_critics,
         target_noise=cfg.target_noise,
         policy_delay=cfg.policy_delay,
+        bc_weight=cfg.demo_bc_weight,
     )
+
+
+def uses_demos(cfg: TrainConfig) -> bool:
+    return cfg.algo != "dqn" and cfg.demo_steps > 0 and cfg.demo_bc_weight > 0
 
 
 def load_agent(checkpoint: Path):
@@ -171,12 +176,17 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
         6,
         **({"alpha": cfg.per_alpha, "beta0": cfg.per_beta0, "eps": cfg.per_eps} if cfg.algo == "per-ddpg" else {}),
     )
+    # The demonstrations, kept apart from the replay ring for the behaviour-cloning term (room for the
+    # last demonstration episode, which may run past demo_steps).
+    demos = make_replay("uniform", cfg.demo_steps + 250, LAYOUT.size, 6) if uses_demos(cfg) else None
     if ckpt is not None:
         for k, m in agent.modules().items():
             m.load_state_dict(ckpt["modules"][k])
         for k, o in agent.optimizers().items():
             o.load_state_dict(ckpt["optimizers"][k])
         replay.load_state(ckpt["replay"])
+        if demos is not None and ckpt.get("demos") is not None:
+            demos.load_state(ckpt["demos"])
         restore_rng(ckpt["rng"], rng, env.task.random)
     logs = _logs = _Logs(out, resume)
 
@@ -188,6 +198,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
             modules=agent.modules(),
             optimizers=agent.optimizers() if with_replay else {},
             replay=replay.state() if with_replay else None,
+            demos=demos.state() if with_replay and demos is not None else None,
             rng=rng_state(rng, env.task.random),
         )
 
@@ -224,6 +235,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
         outcome = Outcome(int(ts.observation["outcome"]))
         terminated = outcome in (Outcome.SUCCESS, Outcome.COLLISION, Outcome.CLEARANCE)
         replay.add(obs, action, ts.reward, next_obs, float(terminated))
+        if demo is not None and demos is not None:
+            demos.add(obs, action, ts.reward, next_obs, float(terminated))
         seen.append(next_obs)
         if len(seen) == 64:  # observation statistics in batches: one update per step costs ~0.2 ms
             agent.observe(np.stack(seen))
@@ -262,7 +275,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
             update_debt += cfg.updates_per_step
             while update_debt >= 1.0:
                 batch = replay.sample(cfg.batch_size, rng)
-                stats, td = agent.update(batch)
+                demo_batch = demos.sample(cfg.demo_batch_size, rng) if demos is not None and len(demos) else None
+                stats, td = agent.update(batch, demo_batch) if demo_batch is not None else agent.update(batch)
                 replay.update_priorities(batch.indices, td)
                 counters["updates"] += 1
                 update_debt -= 1.0

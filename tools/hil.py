@@ -11,8 +11,10 @@ broke.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import sys
 import time
 import uuid
 from pathlib import Path
@@ -25,6 +27,20 @@ from deploy.can_master import CanMaster, frame_bits_worst_case
 from deploy.controller import Controller, ControllerState
 from deploy.onnx_policy import OnnxPolicy
 from sim.can_arm import SimulatedArm
+
+
+@contextlib.contextmanager
+def _short_gil_slices(on: bool, interval_s: float = 2e-4):
+    """Realtime: the controller shares the interpreter with the drives' clock and the bus threads.
+    Python hands the GIL to a waiting thread only every `sys.getswitchinterval()` (5 ms by default,
+    more than a 4 ms cycle), so a controller waking for its cycle could wait a whole period."""
+    old = sys.getswitchinterval()
+    if on:
+        sys.setswitchinterval(interval_s)
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(old)
 
 
 def run_episode(
@@ -50,7 +66,8 @@ def run_episode(
 
                 injector = Injector(plan, arm)
             t_run = time.perf_counter()
-            ctl.run(duration_s, fault_hook=injector)
+            with _short_gil_slices(mode == "realtime"):
+                ctl.run(duration_s, fault_hook=injector)
             run_wall_s = time.perf_counter() - t_run
             if master.bus_off and mode == "lockstep":
                 # The controller can send nothing more, so no SYNC advances the physics: wait out the
