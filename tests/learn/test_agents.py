@@ -87,3 +87,37 @@ def test_dqn_acts_from_its_table_and_learns():
     np.testing.assert_array_equal(a, agent.q.actions[3].numpy())
     rad_s = agent.q(torch.as_tensor(buf.storage.data["obs"][:1]))
     np.testing.assert_allclose(rad_s.numpy()[0], agent.q.actions[3].numpy() * DQ_MAX_RAD_S, rtol=1e-6)
+
+
+def _critic_preferring_large_first_joint(agent: DDPGAgent, obs_size: int) -> None:
+    """Q(s, a) = relu(a_0): the critic rates a larger first-joint action higher, whatever the state."""
+    with torch.no_grad():
+        for m in agent.critic.net:
+            if isinstance(m, torch.nn.Linear):
+                m.weight.zero_()
+                m.bias.zero_()
+                m.weight[0, 0] = 1.0
+        agent.critic.net[0].weight[0, 0] = 0.0
+        agent.critic.net[0].weight[0, obs_size] = 1.0
+
+
+def test_behaviour_cloning_follows_only_demonstrations_the_critic_rates_higher():
+    from learn.replay import UniformReplay
+
+    for demo_a0, kept in ((1.0, True), (-0.9, False)):  # tanh never reaches 1: that demo stays better
+        torch.manual_seed(0)
+        # critic_lr 0: the critic stays as built; only the actor's behaviour-cloning term is under test.
+        agent = DDPGAgent(4, (32, 32), 1e-2, 0.0, 0.9, 0.01, 0.1, bc_weight=50.0)
+        _critic_preferring_large_first_joint(agent, 4)
+        buf, rng = _buffer(n=200, obs=4)
+        demos = UniformReplay(200, 4, 6)
+        for _ in range(200):
+            o = rng.normal(size=4)
+            demos.add(o, np.r_[demo_a0, np.full(5, 0.5)], 0.0, o, 0.0)
+        stats = {}
+        for _ in range(150):
+            stats, _ = agent.update(buf.sample(64, rng), demos.sample(64, rng))
+        a = agent.actor.normalized(torch.as_tensor(demos.storage.data["obs"][:50])).detach()
+        # The other joints follow the demonstration only where the filter kept it.
+        assert (stats["bc_kept"] > 0.5) == kept
+        assert (bool((a[:, 1:] - 0.5).abs().mean() < 0.2)) == kept
