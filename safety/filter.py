@@ -68,6 +68,13 @@ class SafetyConfig:
     """Given the measured positions, the layer brakes once the lag passes this fraction of the budget:
     free motion lagged by at most 16 mm in the adversarial runs, and a hard stop (the drives at their
     torque limits) adds ~10 mm before the arm settles."""
+    tracking_yield_fraction: float = 0.4
+    """Below the brake, a lag past this fraction of the budget makes the setpoint yield: its position is
+    pulled back toward the measured arm (velocity and acceleration kept, so the jerk limits hold) until
+    the lag is back at this fraction. A held arm then presses with a bounded force instead of the
+    setpoints running away from it: the tool on its target conductor, which lies up to the scene's
+    position uncertainty nearer than surveyed, held the arm back 18-20 mm and braked half the
+    trained liveline episodes before."""
     barrier_rate_per_s: float = 2.0
     """gamma: a hazard may be approached at most this many times the distance left per second. At 4 the
     one-cycle acceleration box could not always slow a fast approach in time (QP infeasible, a brake);
@@ -125,6 +132,14 @@ def stop_speed(room, a, j, sqrt=np.sqrt):
     term v a/j covers ramping a full acceleration down and the deceleration up (each a/j long)."""
     c = a / j
     return a * (sqrt(c * c + 2.0 * room / a) - c)
+
+
+def _stop_displacement(v, acc, a, j):
+    """Signed travel of a jerk-limited stop from velocity v and acceleration acc (CasADi or numpy):
+    the acceleration first ramps to zero (|acc|/j, carrying the joint on), then a full stop."""
+    v_eff = v + acc * ca.fabs(acc) / (2 * j)
+    ramp = 0.5 * (v + v_eff) * ca.fabs(acc) / j
+    return ramp + v_eff * ca.fabs(v_eff) / (2 * a) + v_eff * a / (2 * j)
 
 
 class _Solver:
@@ -219,6 +234,23 @@ def _cycle_function(kin: Kinematics, n_hazards: int, n_active: int, active: np.n
     k = cfg.acceleration_hard_factor  # the QP's hard cap on one cycle's change (see SafetyFilter)
     hi = ca.fmin(ca.fmin(ca.DM(DQ_MAX_RAD_S), v_prev + k * da), stop_speed(room_hi, a_dm, j_dm, ca.sqrt))
     lo = ca.fmax(ca.fmax(-ca.DM(DQ_MAX_RAD_S), v_prev - k * da), -stop_speed(room_lo, a_dm, j_dm, ca.sqrt))
+    # One cycle's look-ahead at the joint limits: the speed bound above assumes the setpoint's
+    # acceleration can still be turned, but a setpoint accelerating at full rate toward a limit can be
+    # committed past it while the command is within the bound (the smoother lags the command; the
+    # monitor refused 7 of 20 trained liveline episodes so). If the setpoint one cycle on, still
+    # accelerating, could no longer stop short of the limit, the command drops below the setpoint's
+    # speed so the smoother starts braking that joint now; the command box gives way to that.
+    acc1 = ca.fmin(ca.fmax(ddq + jmax * dt, -a_dm), a_dm)
+    dq1 = dq + ddq * dt + 0.5 * jmax * dt * dt
+    q1 = arm.q + dq * dt + 0.5 * ddq * dt * dt
+    up = q1 + _stop_displacement(dq1, acc1, a_dm, j_dm) > ca.DM(Q_MAX_RAD) - buf
+    acc1n = ca.fmin(ca.fmax(ddq - jmax * dt, -a_dm), a_dm)
+    dq1n = dq + ddq * dt - 0.5 * jmax * dt * dt
+    down = arm.q + dq * dt + 0.5 * ddq * dt * dt + _stop_displacement(dq1n, acc1n, a_dm, j_dm) < ca.DM(Q_MIN_RAD) + buf
+    hi = ca.if_else(up, ca.fmin(hi, dq - da), hi)
+    lo = ca.if_else(up, ca.fmin(lo, hi), lo)
+    lo = ca.if_else(down, ca.fmax(lo, dq + da), lo)
+    hi = ca.if_else(down, ca.fmax(hi, lo), hi)
     centre, half = (lo + hi) / 2, (hi - lo) / 2
     worst = g @ centre - ca.fabs(g) @ half
     # The QP's variables: u = (v - v_prev) / (a dt). Each row scaled to unit norm in u: the rows'

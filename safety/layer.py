@@ -71,6 +71,8 @@ class SafetyLayer:
         self.braking = True
         self.cause = "not armed"
         self._v_cmd = np.zeros(N_JOINTS)
+        self.yields = 0
+        """Cycles in which the setpoint yielded to a lagging arm (see SafetyConfig.tracking_yield_fraction)."""
 
     def rearm(self, q_measured: np.ndarray, dq_measured: np.ndarray | None = None) -> None:
         """Leave the stop: the smoother restarts from the measured state, so the first command equals it."""
@@ -91,16 +93,25 @@ class SafetyLayer:
         against the tracking budget the monitor relies on: beyond it (the arm blocked or pushed, a
         drive not following) the layer brakes."""
         t0 = time.perf_counter()
-        previous = self.smoother.state
+        verified = previous = self.smoother.state
         fr: FilterResult | None = None
         mon: MonitorResult | None = None
         if q_measured is not None and not self.braking:
             lag = self.monitor.tracking_error(q_measured, previous.q_rad)
-            if not lag <= self.cfg.tracking_brake_fraction * self.cfg.tracking_error_m:
+            budget = self.cfg.tracking_error_m
+            if not lag <= self.cfg.tracking_brake_fraction * budget:
                 # Brake along the stop the monitor verified from the last setpoint: a stop restarted
                 # from the measured state has not been checked (in verify-safety it ran the wrist
                 # into the ground).
-                self.brake(f"tracking error {1000 * lag:.0f} mm (budget {1000 * self.cfg.tracking_error_m:.0f} mm)")
+                self.brake(f"tracking error {1000 * lag:.0f} mm (budget {1000 * budget:.0f} mm)")
+            elif lag > self.cfg.tracking_yield_fraction * budget:
+                # Yield: the next setpoint starts from a position pulled back toward the arm. It is
+                # filtered, smoothed and checked by the monitor like any other.
+                keep = self.cfg.tracking_yield_fraction * budget / lag
+                q = np.asarray(q_measured, float)
+                previous = Setpoint(q + keep * (previous.q_rad - q), previous.dq_rad_s, previous.ddq_rad_s2)
+                self.smoother.state = previous
+                self.yields += 1
         if not self.braking:
             fr = self.filter.filter(previous.q_rad, v_nominal, self._v_cmd, previous.dq_rad_s, previous.ddq_rad_s2)
             if fr.status == FilterStatus.FALLBACK:
@@ -118,6 +129,8 @@ class SafetyLayer:
                         )
                     self.smoother.state = previous  # discard the unsafe setpoint
                     self.brake(f"monitor: {mon.reason}")
+        if self.braking and self.smoother.state is previous and previous is not verified:
+            self.smoother.state = previous = verified  # stop along a verified stop, not a yielded one
         status, sp = self.smoother.step(np.zeros(N_JOINTS))
         if status != SmoothStatus.OK:
             # Nothing left to compute with (non-finite state): hold the last setpoint at rest.

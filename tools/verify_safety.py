@@ -36,12 +36,12 @@ from core.observation import SLICES
 from core.robot import DQ_MAX_RAD_S, N_JOINTS, Q_MAX_RAD, Q_MIN_RAD
 from safety.filter import SafetyConfig
 from safety.layer import SafetyLayer
+from sim.can_arm import POSITION_GAIN_PER_S  # the simulated drives' position loop, the same in HIL
 from sim.episodes import FamilyEpisodes
 from sim.task import TaskConfig, make_env
 
 POLICIES = ("random", "greedy", "ram", "limits", "chatter")
 CONTACT_SETTLE_STEPS = 50  # physics steps after a contact before tracking is measured again
-POSITION_GAIN_PER_S = 30.0  # drive position loop: velocity correction per radian of following error
 HIST_US = 20_000  # compute-time histogram range
 
 

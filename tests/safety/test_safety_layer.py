@@ -167,3 +167,46 @@ def test_smoother_reaches_the_target_velocity_within_limits():
         if k == 399:
             np.testing.assert_allclose(sp.dq_rad_s, 1.0, atol=1e-9)
     np.testing.assert_allclose(prev.dq_rad_s, 0.0, atol=1e-9)
+
+
+def test_a_held_arm_makes_the_setpoint_yield_instead_of_braking():
+    # The arm held where it is (the tool on a conductor nearer than surveyed): the setpoints yield to
+    # it and stay within the brake threshold, so the layer keeps running at a bounded lag.
+    lay = SafetyLayer(
+        KIN, SCENE, position_uncertainty_m=SC.position_uncertainty_m, target_conductor=TC, config=TEST_CFG
+    )
+    held = HOME_Q_RAD.copy()
+    lay.rearm(held)
+    cfg = lay.cfg
+    worst = 0.0
+    for _ in range(300):
+        r = lay.step(np.array([0.2, 0, 0, 0, 0, 0]), held, np.zeros(6))
+        worst = max(worst, lay.monitor.tracking_error(held, r.setpoint.q_rad))
+    assert not lay.braking, lay.cause
+    assert lay.yields > 100
+    assert (
+        cfg.tracking_yield_fraction * cfg.tracking_error_m < worst < cfg.tracking_brake_fraction * cfg.tracking_error_m
+    )
+    # A jump past the brake threshold (a push, a drive not following) still brakes.
+    lay.step(np.zeros(6), held - np.array([0.05, 0, 0, 0, 0, 0]), np.zeros(6))
+    assert lay.braking and "tracking error" in lay.cause
+
+
+def test_a_joint_accelerating_toward_its_limit_brakes_in_time():
+    # Full speed asked toward the wrist's upper limit from rest: the smoother lags the command, and
+    # the filter must start braking the setpoint while its jerk-limited stop still ends short of the
+    # limit (the monitor refused such setpoints before the look-ahead).
+    lay = SafetyLayer(
+        KIN, SCENE, position_uncertainty_m=SC.position_uncertainty_m, target_conductor=TC, config=TEST_CFG
+    )
+    q0 = HOME_Q_RAD.copy()
+    q0[5] = Q_MAX_RAD[5] - 1.0
+    lay.rearm(q0)
+    top = -np.inf
+    for _ in range(800):
+        r = lay.step(np.array([0, 0, 0, 0, 0, DQ_MAX_RAD_S[5]]))
+        assert not lay.braking, lay.cause
+        top = max(top, r.setpoint.q_rad[5])
+    assert top <= Q_MAX_RAD[5]
+    assert abs(r.setpoint.dq_rad_s[5]) < 1e-3  # came to rest at the limit's buffer
+    assert top > Q_MAX_RAD[5] - 0.1
