@@ -57,9 +57,11 @@ class SafetyConfig:
     clearance_margin_m: float = 0.05
     """Kept by the filter beyond the MAD and the scene's position uncertainty. It contains the tracking
     budget below; the rest absorbs the filter's linearization over a cycle."""
-    contact_margin_m: float = 0.04
+    contact_margin_m: float = 0.05
     """Kept by the filter from obstacles, the ground and conductors the tool must not touch (contains
-    the tracking budget too)."""
+    the tracking budget too). 20 mm beyond the monitor's 30, as for the conductors: with 10 mm, the
+    tool's curved stop path dipped up to 5 mm past the monitor's threshold at cross-arms, insulators
+    and poles, a refusal (a stop) in 6 of 20 trained liveline episodes."""
     tracking_error_m: float = 0.03
     """How far any point of the real arm may lag the setpoints sent (the drives' following error, as a
     distance). The monitor checks setpoints, so its thresholds are the MAD + uncertainty + this, and
