@@ -31,8 +31,9 @@ class TrainConfig:
     """Run folder: config, logs, checkpoints, evaluation."""
     preset: Literal["default", "paper"] = "default"
     """Hyper-parameter preset applied before any other option."""
-    total_steps: int = 300_000
-    """Environment steps to train for."""
+    total_steps: int = 600_000
+    """Environment steps to train for. 600k took 82 min (paper) with a second training run on the
+    other core of this 2-core machine; the run's eval.csv shows where it stood at 60 minutes."""
     learning_starts: int = 5_000
     """Steps of warm-up actions (demonstrations or uniformly random) before updates begin."""
     demo_steps: int = 20_000
