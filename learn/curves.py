@@ -8,10 +8,11 @@ from pathlib import Path
 import numpy as np
 
 
-def read_progress(run: Path) -> dict[str, np.ndarray]:
-    """A run's training episodes: return, success (0/1), outcome names, step."""
+def read_progress(run: Path, include_demos: bool = False) -> dict[str, np.ndarray]:
+    """A run's training episodes: return, success (0/1), step. Episodes driven by the scripted
+    demonstrations are left out unless asked for: curves and convergence are the learner's own."""
     with (Path(run) / "progress.csv").open() as f:
-        rows = list(csv.DictReader(f))
+        rows = [r for r in csv.DictReader(f) if include_demos or r.get("demo", "0") != "1"]
     return {
         "episode": np.array([int(r["episode"]) for r in rows]),
         "step": np.array([int(r["step"]) for r in rows]),

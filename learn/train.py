@@ -110,7 +110,7 @@ class _Logs:
         self._files = {}
         self._writers = {}
         for name, cols in (
-            ("progress", ["episode", "step", "return", "outcome", "region", "length", "wall_s"]),
+            ("progress", ["episode", "step", "return", "outcome", "region", "length", "wall_s", "demo"]),
             (
                 "eval",
                 [
@@ -248,7 +248,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
 
         if ts.last():
             counters["episode"] += 1
-            recent.append(outcome == Outcome.SUCCESS)
+            if demo is None:  # the progress bar's success rate is the learner's own
+                recent.append(outcome == Outcome.SUCCESS)
             wall = time.perf_counter() - t0
             logs.row(
                 "progress",
@@ -260,10 +261,11 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
                     env.task.episode.region,
                     ep_len,
                     f"{wall:.1f}",
+                    int(demo is not None),
                 ],
             )
             logs.tb.add_scalar("train/return", ep_return, counters["global_step"])
-            logs.tb.add_scalar("train/success_50", float(np.mean(recent)), counters["global_step"])
+            logs.tb.add_scalar("train/success_50", float(np.mean(recent)) if recent else 0.0, counters["global_step"])
             if counters["episode"] % cfg.eval_every_episodes == 0:
                 evaluate_now(cfg, agent, task_config, counters, logs, t0, progress)
             ts = env.reset()

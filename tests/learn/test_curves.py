@@ -16,3 +16,15 @@ def test_converged_only_when_it_stays_above():
     assert 190 < episodes_to_converge(dip, 50, 0.9) <= 245
     assert episodes_to_converge(np.r_[np.ones(100), np.zeros(60)], 50, 0.9) is None
     assert episodes_to_converge(np.ones(10), 50, 0.9) is None
+
+
+def test_demonstration_episodes_are_not_the_learners(tmp_path):
+    from learn.curves import read_progress
+
+    rows = ["episode,step,return,outcome,region,length,wall_s,demo"]
+    rows += [f"{k},{10 * k},1.0,success,1,10,0.1,1" for k in range(1, 4)]  # three scripted successes
+    rows += [f"{k},{10 * k},-1.0,collision,1,10,0.1,0" for k in range(4, 6)]
+    (tmp_path / "progress.csv").write_text("\n".join(rows) + "\n")
+    p = read_progress(tmp_path)
+    assert p["success"].tolist() == [0.0, 0.0] and p["episode"].tolist() == [4, 5]
+    assert read_progress(tmp_path, include_demos=True)["success"].sum() == 3
