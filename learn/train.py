@@ -7,6 +7,7 @@
       tb/                TensorBoard events (losses, returns, success rate)
       checkpoint.pt      the latest checkpoint: networks, optimizers, replay, RNG states, counters
       policy.pt          the final policy (the same format, without replay and optimizers)
+      best.pt            the policy of the best periodic evaluation (success minus collision rate)
 
 `--resume RUN` continues from checkpoint.pt: a killed run loses at most the steps since the last
 checkpoint. The episode in flight at the checkpoint is started afresh.
@@ -267,7 +268,13 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
             logs.tb.add_scalar("train/return", ep_return, counters["global_step"])
             logs.tb.add_scalar("train/success_50", float(np.mean(recent)) if recent else 0.0, counters["global_step"])
             if counters["episode"] % cfg.eval_every_episodes == 0:
-                evaluate_now(cfg, agent, task_config, counters, logs, t0, progress)
+                summary = evaluate_now(cfg, agent, task_config, counters, logs, t0, progress)
+                # Keep the best policy on the validation set (eval_seed; the final evaluation draws
+                # other seeds): the policy's success swings by 20 points between evaluations.
+                score = summary["success_rate"] - summary["collision_rate"]
+                if score > counters.get("best_score", -math.inf):
+                    counters["best_score"], counters["best_step"] = score, counters["global_step"]
+                    checkpoint(out / "best.pt", with_replay=False)
             ts = env.reset()
             obs = ts.observation["observation"]
             demo = demonstrator()

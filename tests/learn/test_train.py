@@ -61,6 +61,19 @@ def test_warm_up_episodes_are_scripted_demonstrations(tmp_path):
     assert successes(demo) > 3 * successes(rand)
 
 
+def test_the_best_periodic_evaluation_keeps_its_policy(tmp_path):
+    out = train(_cfg(tmp_path, eval_every_episodes=4, eval_episodes=2))
+    best = load_checkpoint(out / "best.pt")
+    final = load_checkpoint(out / "checkpoint.pt")["counters"]
+    with (out / "eval.csv").open() as f:
+        evals = list(csv.DictReader(f))
+    scores = [float(r["success_rate"]) - float(r["collision_rate"]) for r in evals]
+    assert len(evals) >= 2
+    assert final["best_score"] == max(scores)
+    # The first evaluation reaching the best score wrote best.pt, at that step.
+    assert best["counters"]["global_step"] == int(evals[scores.index(max(scores))]["step"])
+
+
 def test_same_seed_same_weights(tmp_path):
     a = train(_cfg(tmp_path / "a"))
     b = train(_cfg(tmp_path / "b"))
