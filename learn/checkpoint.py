@@ -37,26 +37,42 @@ def _to_numpy(d: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
     return {k: v.numpy() for k, v in d.items()}
 
 
-def rng_state(np_rng: np.random.Generator, task_random: np.random.RandomState) -> dict[str, Any]:
-    name, keys, pos, has_gauss, cached = task_random.get_state()
+def _random_state(r: np.random.RandomState) -> dict[str, Any]:
+    name, keys, pos, has_gauss, cached = r.get_state()
     return {
-        "numpy": json.dumps(np_rng.bit_generator.state),
-        "torch": torch.get_rng_state(),
-        "task": {
-            "name": name,
-            "keys": torch.from_numpy(keys.astype(np.int64)),
-            "pos": int(pos),
-            "has_gauss": int(has_gauss),
-            "cached": float(cached),
-        },
+        "name": name,
+        "keys": torch.from_numpy(keys.astype(np.int64)),
+        "pos": int(pos),
+        "has_gauss": int(has_gauss),
+        "cached": float(cached),
     }
 
 
-def restore_rng(state: dict[str, Any], np_rng: np.random.Generator, task_random: np.random.RandomState) -> None:
+def _set_random_state(r: np.random.RandomState, t: dict[str, Any]) -> None:
+    r.set_state((t["name"], t["keys"].numpy().astype(np.uint32), t["pos"], t["has_gauss"], t["cached"]))
+
+
+def rng_state(
+    np_rng: np.random.Generator, task_random: np.random.RandomState, episode_random: np.random.RandomState | None = None
+) -> dict[str, Any]:
+    state = {"numpy": json.dumps(np_rng.bit_generator.state), "torch": torch.get_rng_state()}
+    state["task"] = _random_state(task_random)
+    if episode_random is not None:
+        state["episodes"] = _random_state(episode_random)
+    return state
+
+
+def restore_rng(
+    state: dict[str, Any],
+    np_rng: np.random.Generator,
+    task_random: np.random.RandomState,
+    episode_random: np.random.RandomState | None = None,
+) -> None:
     np_rng.bit_generator.state = json.loads(state["numpy"])
     torch.set_rng_state(state["torch"])
-    t = state["task"]
-    task_random.set_state((t["name"], t["keys"].numpy().astype(np.uint32), t["pos"], t["has_gauss"], t["cached"]))
+    _set_random_state(task_random, state["task"])
+    if episode_random is not None and "episodes" in state:
+        _set_random_state(episode_random, state["episodes"])
 
 
 def save_checkpoint(

@@ -188,7 +188,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
         replay.load_state(ckpt["replay"])
         if demos is not None and ckpt.get("demos") is not None:
             demos.load_state(ckpt["demos"])
-        restore_rng(ckpt["rng"], rng, env.task.random)
+        restore_rng(ckpt["rng"], rng, env.task.random, env.task.episode_random)
     logs = _logs = _Logs(out, resume)
 
     def checkpoint(path: Path, with_replay: bool) -> None:
@@ -200,7 +200,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
             optimizers=agent.optimizers() if with_replay else {},
             replay=replay.state() if with_replay else None,
             demos=demos.state() if with_replay and demos is not None else None,
-            rng=rng_state(rng, env.task.random),
+            rng=rng_state(rng, env.task.random, env.task.episode_random),
         )
 
     # -- the loop ----------------------------------------------------------------------------

@@ -103,6 +103,10 @@ class LiveLineReach(base.Task):
 
     def __init__(self, source: EpisodeSource, config: TaskConfig | None = None, random=None) -> None:
         super().__init__(random=random)
+        # Episodes (scenes, targets, start states) come from their own stream, seeded from the task's:
+        # the noise and randomization draws of an episode depend on its length, so with one stream
+        # two policies evaluated with the same seed would meet different episodes after the first.
+        self.episode_random = np.random.RandomState(self.random.randint(2**31 - 1))
         self.source = source
         self.config = config or TaskConfig()
         cfg = self.config.sim2real
@@ -170,7 +174,7 @@ class LiveLineReach(base.Task):
         )
 
     def initialize_episode(self, physics: mujoco.Physics) -> None:
-        scenario, episode = self.source.next(self.random)
+        scenario, episode = self.source.next(self.episode_random)
         if scenario is not self._scenario:
             self._load_scene(physics, scenario)
         cfg = self.config.sim2real

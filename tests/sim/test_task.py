@@ -45,6 +45,23 @@ def test_same_seed_same_episode_and_reset_randomizes():
     assert len({tuple(np.round(s, 6)) for s in starts}) == 4
 
 
+def test_the_episodes_of_a_seed_do_not_depend_on_the_policy():
+    # Two policies, episodes of different lengths (so different numbers of noise draws): the same
+    # seed must still give the same sequence of episodes, or evaluations could not be compared.
+    def episodes(policy, n=4):
+        env = make_env(episode_source("paper", "random"), seed=11)
+        out = []
+        for _ in range(n):
+            ts = env.reset()
+            out.append((env.task.episode.region, tuple(np.round(env.task.episode.target_xyz, 9))))
+            while not ts.last():
+                ts = env.step(policy(ts.observation["observation"]))
+        return out
+
+    rng = np.random.default_rng(0)
+    assert episodes(lambda o: np.zeros(6)) == episodes(lambda o: rng.uniform(-1, 1, 6))
+
+
 def test_scripted_reach_succeeds_on_shipped_episodes():
     sc = default_scenario("liveline")
     for k in range(3):
