@@ -139,8 +139,9 @@ def stop_speed(room, a, j, sqrt=np.sqrt):
 def _stop_displacement(v, acc, a, j):
     """Signed travel of a jerk-limited stop from velocity v and acceleration acc (CasADi or numpy):
     the acceleration first ramps to zero (|acc|/j, carrying the joint on), then a full stop."""
+    t = ca.fabs(acc) / j
     v_eff = v + acc * ca.fabs(acc) / (2 * j)
-    ramp = 0.5 * (v + v_eff) * ca.fabs(acc) / j
+    ramp = v * t + acc * t * t / 3  # exact for a jerk-limited ramp of the acceleration to zero
     return ramp + v_eff * ca.fabs(v_eff) / (2 * a) + v_eff * a / (2 * j)
 
 
@@ -208,11 +209,18 @@ def _cycle_function(kin: Kinematics, n_hazards: int, n_active: int, active: np.n
     #   carrying the joint further (at 1.7 rad/s and full acceleration, 0.17 rad more than from rest).
     a_dm, j_dm = ca.DM(a), ca.DM(jmax)
     v_eff = dq + ddq * ca.fabs(ddq) / (2 * j_dm)
-    ramp = 0.5 * (dq + v_eff) * ca.fabs(ddq) / j_dm
-    stop_disp = ramp + v_eff * ca.fabs(v_eff) / (2 * a_dm) + v_eff * a_dm / (2 * j_dm)
+    stop_disp = _stop_displacement(dq, ddq, a_dm, j_dm)
     stop_gain = ca.fabs(v_eff) / a_dm + a_dm / (2 * j_dm)
     at = ca.Function("rows_at", [arm.q, arm.tool, hazards], [d, jac])
     d_stop, jac_stop = at(arm.q + stop_disp, arm.tool, hazards)
+    # The same stop seen one cycle on with the setpoint's acceleration held. The stop rows are linear
+    # in the command, but the setpoint follows the command with the smoother's lag: a row the QP
+    # satisfies by a lower command can still see the setpoint's own stop creep inward (the monitor
+    # refused 16 of 30 paper episodes so, at the end of the stop). A row that is kept now but would be
+    # lost a cycle on asks for the setpoint itself to brake (see SafetyFilter.filter).
+    q_ahead = arm.q + dq * dt + 0.5 * ddq * dt * dt + _stop_displacement(dq + ddq * dt, ddq, a_dm, j_dm)
+    d_ahead, _ = at(q_ahead, arm.tool, hazards)
+    losing = ca.sum1((d_ahead < d_min) * (d_stop >= d_min)) if n_active else ca.DM(0)
     g_stop = jac_stop @ ca.diag(stop_gain)
     g = ca.vertcat(jac, g_stop)
     b = ca.vertcat(-cfg.barrier_rate_per_s * slack, d_min - d_stop + g_stop @ v_prev)
@@ -272,7 +280,7 @@ def _cycle_function(kin: Kinematics, n_hazards: int, n_active: int, active: np.n
     # fmin/fmax drop NaN in C, so the finiteness check sums the raw inputs as well as the outputs.
     inputs = ca.vertcat(arm.q, v_prev, v_nom, dq, ddq)
     check = ca.sum1(inputs) + ca.sum1(slack) + ca.sum1(ca.vec(rows_u))
-    flags = ca.vertcat(uncorrectable, ca.sum1(lo > hi + 1e-12), check)
+    flags = ca.vertcat(uncorrectable, ca.sum1(lo > hi + 1e-12), check, losing)
     return ca.Function(
         f"hs_safety_cycle_{n_hazards}h_{n_active}r_{hashlib.sha1(active.tobytes()).hexdigest()[:8]}",
         [arm.q, v_prev, v_nom, dq, ddq, arm.tool, ca.reshape(hazards.T, -1, 1), d_min],
@@ -438,6 +446,21 @@ class SafetyFilter:
             return self._fallback("a clearance row no joint can correct", t0, slack, cslack)
         if flags[1] > 0:
             return self._fallback("joint bounds cannot all hold (at a limit, too fast)", t0, slack, cslack)
+        if flags[3] > 0:
+            # A stop row about to be lost through the smoother's lag: brake the setpoint's own
+            # velocity by one cycle of acceleration (its stop only shortens), whatever the command was.
+            v = dq - np.clip(dq, -self._d, self._d)
+            dv = v - aim
+            return FilterResult(
+                FilterStatus.MODIFIED,
+                v,
+                math.sqrt(float(dv @ dv)),
+                slack,
+                cslack,
+                "stop look-ahead",
+                "",
+                time.perf_counter() - t0,
+            )
         n = self.n_constraints
         # Rows that some v in the box could violate (excess > 0); the rest cannot bind this cycle.
         live = np.flatnonzero(excess > 0.0)

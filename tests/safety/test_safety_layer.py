@@ -210,3 +210,28 @@ def test_a_joint_accelerating_toward_its_limit_brakes_in_time():
     assert top <= Q_MAX_RAD[5]
     assert abs(r.setpoint.dq_rad_s[5]) < 1e-3  # came to rest at the limit's buffer
     assert top > Q_MAX_RAD[5] - 0.1
+
+
+def test_the_filters_stop_displacement_matches_ruckigs_stop():
+    # The stop barrier and the look-ahead place the stop's end with `_stop_displacement`; the monitor
+    # checks Ruckig's true jerk-limited stop. Short of it by more than a few mrad, setpoints the filter
+    # passes are refused (the trapezoid ramp it replaced was short by up to 6.6 mrad on the wrist).
+    import casadi as ca
+    import ruckig
+
+    from safety.filter import _stop_displacement
+
+    otg, inp, tr = ruckig.Ruckig(6), ruckig.InputParameter(6), ruckig.Trajectory(6)
+    inp.control_interface = ruckig.ControlInterface.Velocity
+    inp.synchronization = ruckig.Synchronization.No
+    inp.target_velocity, inp.target_acceleration = [0.0] * 6, [0.0] * 6
+    inp.max_velocity = list(DQ_MAX_RAD_S * 1.01)
+    inp.max_acceleration, inp.max_jerk = list(DDQ_MAX_RAD_S2), list(DDDQ_MAX_RAD_S3)
+    rng = np.random.default_rng(0)
+    for _ in range(500):
+        dq, ddq = rng.uniform(-1, 1, 6) * DQ_MAX_RAD_S, rng.uniform(-1, 1, 6) * DDQ_MAX_RAD_S2
+        inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0] * 6, dq.tolist(), ddq.tolist()
+        otg.calculate(inp, tr)
+        end = np.array(tr.at_time(tr.duration)[0])
+        est = np.array(_stop_displacement(ca.DM(dq), ca.DM(ddq), ca.DM(DDQ_MAX_RAD_S2), ca.DM(DDDQ_MAX_RAD_S3)))
+        assert np.all(np.abs(end) - np.sign(end) * est.ravel() < 2.5e-3)
