@@ -32,8 +32,8 @@ class TrainConfig:
     preset: Literal["default", "paper"] = "default"
     """Hyper-parameter preset applied before any other option."""
     total_steps: int = 600_000
-    """Environment steps to train for. 600k took 82 min (paper) with a second training run on the
-    other core of this 2-core machine; the run's eval.csv shows where it stood at 60 minutes."""
+    """Environment steps to train for. 600k took 79 min (paper) and 86 min (liveline) with a second
+    training run on the other core of this 2-core machine; eval.csv shows where a run stood at 60 min."""
     learning_starts: int = 5_000
     """Steps of warm-up actions (demonstrations or uniformly random) before updates begin."""
     demo_steps: int = 20_000
