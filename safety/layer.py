@@ -90,7 +90,8 @@ class SafetyLayer:
         self, v_nominal: np.ndarray, q_measured: np.ndarray | None = None, dq_measured: np.ndarray | None = None
     ) -> CycleResult:
         """One cycle. With the measured joint positions, the arm's lag behind the setpoints is checked
-        against the tracking budget the monitor relies on: beyond it (the arm blocked or pushed, a
+        against the tracking budget the monitor relies on: past `tracking_yield_fraction` of it the
+        setpoint yields toward the arm (a held arm), past `tracking_brake_fraction` (the arm pushed, a
         drive not following) the layer brakes."""
         t0 = time.perf_counter()
         verified = previous = self.smoother.state
