@@ -81,3 +81,16 @@ def test_realtime_mode_runs_on_the_wall_clock(tmp_path, small_policy):
     assert np.all(np.diff(tel["wall_s"]) > 0)  # one cycle start per period, in order
     assert set(r["period_jitter_us"]) == {"p50", "p99", "max"}
     assert r["deadline_misses"] == r["per_episode"][0]["overruns"]
+
+
+def test_realtime_runs_with_short_gil_slices_and_restores_them():
+    import sys
+
+    from tools.hil import _short_gil_slices
+
+    before = sys.getswitchinterval()
+    with _short_gil_slices(True):
+        assert sys.getswitchinterval() < 1e-3 < before  # shorter than a 4 ms cycle's share
+    assert sys.getswitchinterval() == before
+    with _short_gil_slices(False):
+        assert sys.getswitchinterval() == before
