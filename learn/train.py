@@ -284,8 +284,10 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
             update_debt += cfg.updates_per_step
             while update_debt >= 1.0:
                 batch = replay.sample(cfg.batch_size, rng)
-                demo_batch = demos.sample(cfg.demo_batch_size, rng) if demos is not None and len(demos) else None
-                stats, td = agent.update(batch, demo_batch) if demo_batch is not None else agent.update(batch)
+                if demos is not None and len(demos):
+                    stats, td = agent.update(batch, demos.sample(cfg.demo_batch_size, rng))
+                else:
+                    stats, td = agent.update(batch)
                 replay.update_priorities(batch.indices, td)
                 counters["updates"] += 1
                 update_debt -= 1.0

@@ -218,7 +218,8 @@ def _cycle_function(kin: Kinematics, n_hazards: int, n_active: int, active: np.n
     # satisfies by a lower command can still see the setpoint's own stop creep inward (the monitor
     # refused 16 of 30 paper episodes so, at the end of the stop). A row that is kept now but would be
     # lost a cycle on asks for the setpoint itself to brake (see SafetyFilter.filter).
-    q_ahead = arm.q + dq * dt + 0.5 * ddq * dt * dt + _stop_displacement(dq + ddq * dt, ddq, a_dm, j_dm)
+    q1 = arm.q + dq * dt + 0.5 * ddq * dt * dt  # the setpoint one cycle on, acceleration held
+    q_ahead = q1 + _stop_displacement(dq + ddq * dt, ddq, a_dm, j_dm)
     d_ahead, _ = at(q_ahead, arm.tool, hazards)
     losing = ca.sum1((d_ahead < d_min) * (d_stop >= d_min)) if n_active else ca.DM(0)
     g_stop = jac_stop @ ca.diag(stop_gain)
@@ -244,19 +245,20 @@ def _cycle_function(kin: Kinematics, n_hazards: int, n_active: int, active: np.n
     k = cfg.acceleration_hard_factor  # the QP's hard cap on one cycle's change (see SafetyFilter)
     hi = ca.fmin(ca.fmin(ca.DM(DQ_MAX_RAD_S), v_prev + k * da), stop_speed(room_hi, a_dm, j_dm, ca.sqrt))
     lo = ca.fmax(ca.fmax(-ca.DM(DQ_MAX_RAD_S), v_prev - k * da), -stop_speed(room_lo, a_dm, j_dm, ca.sqrt))
+
     # One cycle's look-ahead at the joint limits: the speed bound above assumes the setpoint's
     # acceleration can still be turned, but a setpoint accelerating at full rate toward a limit can be
     # committed past it while the command is within the bound (the smoother lags the command; the
     # monitor refused 7 of 20 trained liveline episodes so). If the setpoint one cycle on, still
     # accelerating, could no longer stop short of the limit, the command drops below the setpoint's
     # speed so the smoother starts braking that joint now; the command box gives way to that.
-    acc1 = ca.fmin(ca.fmax(ddq + jmax * dt, -a_dm), a_dm)
-    dq1 = dq + ddq * dt + 0.5 * jmax * dt * dt
-    q1 = arm.q + dq * dt + 0.5 * ddq * dt * dt
-    up = q1 + _stop_displacement(dq1, acc1, a_dm, j_dm) > ca.DM(Q_MAX_RAD) - buf
-    acc1n = ca.fmin(ca.fmax(ddq - jmax * dt, -a_dm), a_dm)
-    dq1n = dq + ddq * dt - 0.5 * jmax * dt * dt
-    down = arm.q + dq * dt + 0.5 * ddq * dt * dt + _stop_displacement(dq1n, acc1n, a_dm, j_dm) < ca.DM(Q_MIN_RAD) + buf
+    def stop_end_pushed(sign: float):
+        """Where the stop ends if the setpoint's acceleration is pushed one more cycle toward `sign`."""
+        acc1 = ca.fmin(ca.fmax(ddq + sign * jmax * dt, -a_dm), a_dm)
+        return q1 + _stop_displacement(dq + ddq * dt + sign * 0.5 * jmax * dt * dt, acc1, a_dm, j_dm)
+
+    up = stop_end_pushed(1.0) > ca.DM(Q_MAX_RAD) - buf
+    down = stop_end_pushed(-1.0) < ca.DM(Q_MIN_RAD) + buf
     hi = ca.if_else(up, ca.fmin(hi, dq - da), hi)
     lo = ca.if_else(up, ca.fmin(lo, hi), lo)
     lo = ca.if_else(down, ca.fmax(lo, dq + da), lo)

@@ -285,6 +285,11 @@ CHUNK_EPISODES = 25
 """Episodes per chunk: the unit of parallel work and of resumption (one small JSON file each)."""
 
 
+def _kinds(policy_path: Path | None) -> list[str]:
+    """The nominal policies of a verification, in the order episodes cycle through them."""
+    return list(POLICIES) + (["trained"] if policy_path else [])
+
+
 def _chunk_episodes(total: int, chunk: int, size: int) -> int:
     return max(0, min(size, total - chunk * size))
 
@@ -294,7 +299,7 @@ def run_chunk(
 ) -> dict:
     """Episodes `chunk * size ...` of a verification: a fresh env and RNG seeded by (seed, chunk), so a
     chunk gives the same counts whether it runs alone, in a worker, or after a restart."""
-    kinds = list(POLICIES) + (["trained"] if policy_path else [])
+    kinds = _kinds(policy_path)
     trained = None
     if policy_path is not None:
         from deploy.onnx_policy import OnnxPolicy
@@ -384,7 +389,7 @@ def verify(
             for fut in concurrent.futures.as_completed([pool.submit(run_chunk, *a) for a in args]):
                 keep(fut.result())
 
-    kinds = list(POLICIES) + (["trained"] if policy_path else [])
+    kinds = _kinds(policy_path)
     per = {k: Counts() for k in kinds}
     total = Counts()
     for k in range(n_chunks):
