@@ -42,6 +42,7 @@ from core.kinematics import Kinematics
 from core.robot import DDDQ_MAX_RAD_S3, DDQ_MAX_RAD_S2, DQ_MAX_RAD_S, N_JOINTS, Q_MAX_RAD, Q_MIN_RAD
 from core.scene import SceneGeometry
 from safety.constraints import NO_LIMIT, ClearanceRows, rows_sx
+from safety.monitor import monitor_rows
 
 _INF = osqp.constant("OSQP_INFTY")  # OSQP reads bounds at or beyond this as absent
 _SOLVED = osqp.constant("OSQP_SOLVED")
@@ -77,6 +78,15 @@ class SafetyConfig:
     setpoints running away from it: the tool on its target conductor, which lies up to the scene's
     position uncertainty nearer than surveyed, held the arm back 18-20 mm and braked half the
     trained liveline episodes before."""
+    stop_lookahead_buffer_m: float = 0.005
+    """The stop look-ahead (see `_cycle_function`) brakes the setpoint where its stop end is about to
+    cross the filter's requirement, and again where it is about to come within this distance of the
+    monitor's threshold: inside the margin, the rows ask only what braking gives, and the smoother's
+    lag let stop ends slide from there into the monitor's refusal (7 of 30 paper episodes)."""
+    monitor_backup_cycles: int = 50
+    """A monitor refusal sends the next setpoint of the last verified stop (the backup) and lets the
+    filter try again next cycle; this many refusals in a row (0.1 s at 500 Hz) latch the brake, as
+    does a backup that has come to rest."""
     barrier_rate_per_s: float = 2.0
     """gamma: a hazard may be approached at most this many times the distance left per second. At 4 the
     one-cycle acceleration box could not always slow a fast approach in time (QP infeasible, a brake);
@@ -123,6 +133,10 @@ class FilterResult:
     reason: str
     """Why FALLBACK ('' otherwise): the solver status or the input that was refused."""
     solve_s: float
+    stop_cycle: bool = False
+    """The command is zero for one cycle (the stop look-ahead): the smoother then moves the setpoint
+    along its own jerk-limited stop, so where that stop ends does not move. The next cycle's reference
+    command is the setpoint's velocity, not this zero."""
 
 
 def stop_speed(room, a, j, sqrt=np.sqrt):
@@ -137,12 +151,37 @@ def stop_speed(room, a, j, sqrt=np.sqrt):
 
 
 def _stop_displacement(v, acc, a, j):
-    """Signed travel of a jerk-limited stop from velocity v and acceleration acc (CasADi or numpy):
-    the acceleration first ramps to zero (|acc|/j, carrying the joint on), then a full stop."""
-    t = ca.fabs(acc) / j
-    v_eff = v + acc * ca.fabs(acc) / (2 * j)
-    ramp = v * t + acc * t * t / 3  # exact for a jerk-limited ramp of the acceleration to zero
-    return ramp + v_eff * ca.fabs(v_eff) / (2 * a) + v_eff * a / (2 * j)
+    """Signed travel of the time-optimal jerk-limited stop from velocity v and acceleration acc to rest
+    (CasADi expressions, elementwise): Ruckig's stop in the velocity interface, which the monitor checks.
+
+    With v >= 0 (the other sign mirrors it) the jerk is bang-bang. Normally the acceleration ramps
+    down to a peak deceleration -A (A = sqrt(j v + acc^2 / 2), held at -a if that is larger) and back
+    to zero. When the joint is already braking so hard that ramping the deceleration out would carry
+    the speed through zero (acc < 0 and j v < acc^2 / 2), the acceleration instead ramps up through
+    zero to a small peak and back: the speed dips below zero and returns. The earlier estimate always
+    ramped the acceleration to zero first, exact when it pushes the joint on but up to 0.15 rad long
+    for a joint already braking: the filter then guarded a stop end the arm never reached, while the
+    true one crept into the monitor's threshold (12 of 30 paper episodes braked so)."""
+    sgn = ca.if_else(v >= 0, 1.0, -1.0)
+    vn, an = sgn * v, sgn * acc
+
+    def phase(p, w, c, jerk, t):  # constant jerk for t from position p, velocity w, acceleration c
+        return p + w * t + c * t * t / 2 + jerk * t * t * t / 6, w + c * t + jerk * t * t / 2
+
+    # Decelerating peak: -j down to -peak, hold at -a if the peak is capped, +j back to zero.
+    peak = ca.fmin(ca.sqrt(j * vn + an * an / 2), a)
+    t1 = (an + peak) / j
+    p1, v1 = phase(0.0, vn, an, -j, t1)
+    t2 = ca.fmax(0.0, (v1 - peak * peak / (2 * j)) / ca.fmax(peak, 1e-12))
+    p2, v2 = phase(p1, v1, -peak, 0.0, t2)
+    p_down, _ = phase(p2, v2, -peak, j, peak / j)
+    # Over-braking: +j up to a positive peak, -j back to zero.
+    up = ca.sqrt(ca.fmax(0.0, an * an / 2 - j * vn))
+    t1u = (up - an) / j
+    p1u, v1u = phase(0.0, vn, an, j, t1u)
+    p_up, _ = phase(p1u, v1u, up, -j, up / j)
+    over = (an < 0) * (j * vn < an * an / 2)
+    return sgn * ca.if_else(over, p_up, p_down)
 
 
 class _Solver:
@@ -186,6 +225,7 @@ def _cycle_function(kin: Kinematics, n_hazards: int, n_active: int, active: np.n
     arm = kin.symbolic
     hazards = ca.SX.sym("hazards", n_hazards, 7)
     d_min = ca.SX.sym("d_min", n_active)
+    d_hard = ca.SX.sym("d_hard", n_active)  # the monitor's thresholds plus the look-ahead buffer
     v_prev = ca.SX.sym("v_prev", N_JOINTS)
     v_nom = ca.SX.sym("v_nom", N_JOINTS)
     dq, ddq = ca.SX.sym("dq", N_JOINTS), ca.SX.sym("ddq", N_JOINTS)
@@ -221,7 +261,8 @@ def _cycle_function(kin: Kinematics, n_hazards: int, n_active: int, active: np.n
     q1 = arm.q + dq * dt + 0.5 * ddq * dt * dt  # the setpoint one cycle on, acceleration held
     q_ahead = q1 + _stop_displacement(dq + ddq * dt, ddq, a_dm, j_dm)
     d_ahead, _ = at(q_ahead, arm.tool, hazards)
-    losing = ca.sum1((d_ahead < d_min) * (d_stop >= d_min)) if n_active else ca.DM(0)
+    crossing = (d_ahead < d_min) * (d_stop >= d_min) + (d_ahead < d_hard) * (d_ahead < d_stop)
+    losing = ca.sum1(crossing) if n_active else ca.DM(0)
     g_stop = jac_stop @ ca.diag(stop_gain)
     g = ca.vertcat(jac, g_stop)
     b = ca.vertcat(-cfg.barrier_rate_per_s * slack, d_min - d_stop + g_stop @ v_prev)
@@ -285,7 +326,7 @@ def _cycle_function(kin: Kinematics, n_hazards: int, n_active: int, active: np.n
     flags = ca.vertcat(uncorrectable, ca.sum1(lo > hi + 1e-12), check, losing)
     return ca.Function(
         f"hs_safety_cycle_{n_hazards}h_{n_active}r_{hashlib.sha1(active.tobytes()).hexdigest()[:8]}",
-        [arm.q, v_prev, v_nom, dq, ddq, arm.tool, ca.reshape(hazards.T, -1, 1), d_min],
+        [arm.q, v_prev, v_nom, dq, ddq, arm.tool, ca.reshape(hazards.T, -1, 1), d_min, d_hard],
         [
             ca.densify(slack),
             ca.densify(excess),
@@ -333,6 +374,14 @@ class SafetyFilter:
         self._cycle.bind(5, kinematics.tool_params)
         self._cycle.bind(6, table.ravel())
         self._cycle.bind(7, self.rows.d_min[self._act])
+        watched = monitor_rows(
+            kinematics,
+            scene,
+            position_uncertainty_m=position_uncertainty_m,
+            target_conductor=target_conductor,
+            tracking_error_m=cfg.tracking_error_m,
+        )
+        self._cycle.bind(8, watched.d_min[self._act] + cfg.stop_lookahead_buffer_m)
         self._cond = self.rows.is_conductor_row[self._act]
         self._names = [self.rows.names[int(i)] for i in self._act]
         self._row_names = [*self._names, *(f"{n} (stop)" for n in self._names)]
@@ -449,19 +498,19 @@ class SafetyFilter:
         if flags[1] > 0:
             return self._fallback("joint bounds cannot all hold (at a limit, too fast)", t0, slack, cslack)
         if flags[3] > 0:
-            # A stop row about to be lost through the smoother's lag: brake the setpoint's own
-            # velocity by one cycle of acceleration (its stop only shortens), whatever the command was.
-            v = dq - np.clip(dq, -self._d, self._d)
-            dv = v - aim
+            # A stop row about to be lost through the smoother's lag: the setpoint follows its own stop
+            # for one cycle, whatever the command was. (Braking the command by one cycle of
+            # acceleration instead let a joint already braking hard ease off, and the stop end slid on.)
             return FilterResult(
                 FilterStatus.MODIFIED,
-                v,
-                math.sqrt(float(dv @ dv)),
+                self._zero.copy(),
+                math.sqrt(float(aim @ aim)),
                 slack,
                 cslack,
                 "stop look-ahead",
                 "",
                 time.perf_counter() - t0,
+                stop_cycle=True,
             )
         n = self.n_constraints
         # Rows that some v in the box could violate (excess > 0); the rest cannot bind this cycle.

@@ -6,6 +6,13 @@
 
 Braking latches: once a cycle brakes, every later cycle brakes until `rearm` (DESIGN.md invariant 3:
 motion after a stop needs an explicit re-arm, and the first command equals the measured state).
+
+A monitor refusal first backs off instead of latching: the cycle sends the next setpoint of the stop
+the monitor verified last cycle (the backup), and the next cycle the filter tries again from there.
+Every setpoint sent is still either verified itself or on a verified stop (invariant 1), as with a
+latched brake; only `SafetyConfig.monitor_backup_cycles` refusals in a row, or a stop that reaches
+rest, latch. (Latched on the first refusal, near obstacles the trained paper policy braked in 12 of 30
+episodes: the filter's stop rows see the stop's end, the monitor its whole path.)
 The same object runs in the simulator (evaluation, verify-safety) and in the controller's loop.
 """
 
@@ -37,6 +44,9 @@ class CycleResult:
     intervened: bool
     """The filter changed the policy's command, or braking overrode it."""
     compute_s: float
+    backup: bool = False
+    """The monitor refused this cycle's setpoint and the cycle followed the last verified stop instead
+    (not latched: `braking` stays False; see the module docstring)."""
 
 
 class SafetyLayer:
@@ -73,6 +83,9 @@ class SafetyLayer:
         self._v_cmd = np.zeros(N_JOINTS)
         self.yields = 0
         """Cycles in which the setpoint yielded to a lagging arm (see SafetyConfig.tracking_yield_fraction)."""
+        self.backups = 0
+        """Cycles in which the monitor refused the setpoint and the last verified stop was followed."""
+        self._refused_in_row = 0
 
     def rearm(self, q_measured: np.ndarray, dq_measured: np.ndarray | None = None) -> None:
         """Leave the stop: the smoother restarts from the measured state, so the first command equals it."""
@@ -80,6 +93,7 @@ class SafetyLayer:
         self.filter.reset()
         self._v_cmd = np.array(self.smoother.state.dq_rad_s)
         self.braking, self.cause = False, ""
+        self._refused_in_row = 0
 
     def brake(self, cause: str) -> None:
         """Stop from the current setpoint on (latched until `rearm`)."""
@@ -97,6 +111,7 @@ class SafetyLayer:
         verified = previous = self.smoother.state
         fr: FilterResult | None = None
         mon: MonitorResult | None = None
+        backup = False
         if q_measured is not None and not self.braking:
             lag = self.monitor.tracking_error(q_measured, previous.q_rad)
             budget = self.cfg.tracking_error_m
@@ -124,17 +139,26 @@ class SafetyLayer:
                 else:
                     mon = self.monitor.check(sp, previous)
                     if mon.ok:
-                        self._v_cmd = fr.command_rad_s
+                        self._refused_in_row = 0
+                        self._v_cmd = sp.dq_rad_s if fr.stop_cycle else fr.command_rad_s
                         return CycleResult(
                             sp, False, "", fr, mon, fr.status == FilterStatus.MODIFIED, time.perf_counter() - t0
                         )
                     self.smoother.state = previous  # discard the unsafe setpoint
-                    self.brake(f"monitor: {mon.reason}")
-        if self.braking and self.smoother.state is previous and previous is not verified:
+                    self._refused_in_row += 1
+                    at_rest = not np.any(np.abs(verified.dq_rad_s) > 1e-3)
+                    if at_rest or self._refused_in_row >= self.cfg.monitor_backup_cycles:
+                        self.brake(f"monitor: {mon.reason}")
+                    else:
+                        backup = True
+        if (self.braking or backup) and self.smoother.state is previous and previous is not verified:
             self.smoother.state = previous = verified  # stop along a verified stop, not a yielded one
         status, sp = self.smoother.step(np.zeros(N_JOINTS))
         if status != SmoothStatus.OK:
             # Nothing left to compute with (non-finite state): hold the last setpoint at rest.
             sp = Setpoint(previous.q_rad.copy(), np.zeros(N_JOINTS), np.zeros(N_JOINTS))
         self._v_cmd = sp.dq_rad_s
+        if backup:
+            self.backups += 1
+            return CycleResult(sp, False, "", fr, mon, True, time.perf_counter() - t0, backup=True)
         return CycleResult(sp, True, self.cause, fr, mon, True, time.perf_counter() - t0)

@@ -38,6 +38,27 @@ class MonitorResult:
     stop_time_s: float
 
 
+def monitor_rows(
+    kinematics: Kinematics,
+    scene: SceneGeometry,
+    *,
+    position_uncertainty_m: float,
+    target_conductor: int,
+    tracking_error_m: float,
+) -> ClearanceRows:
+    """The rows the monitor checks, with its thresholds: the MAD + uncertainty + the tracking budget
+    from energized conductors, the tracking budget for contact, and the setpoint may lead a tool
+    touching its target by the budget."""
+    return ClearanceRows(
+        kinematics,
+        scene,
+        clearance_m=scene.clearance_m + position_uncertainty_m + tracking_error_m,
+        contact_margin_m=tracking_error_m,
+        target_conductor=target_conductor,
+        target_touch_m=-tracking_error_m,
+    )
+
+
 class Monitor:
     """Allocated once; `check` each cycle."""
 
@@ -54,13 +75,12 @@ class Monitor:
     ) -> None:
         self.cycle_s = cycle_s
         self._kin = kinematics
-        self.rows = ClearanceRows(
+        self.rows = monitor_rows(
             kinematics,
             scene,
-            clearance_m=scene.clearance_m + position_uncertainty_m + tracking_error_m,
-            contact_margin_m=tracking_error_m,
+            position_uncertainty_m=position_uncertainty_m,
             target_conductor=target_conductor,
-            target_touch_m=-tracking_error_m,  # the setpoint may lead a touching tool by the budget
+            tracking_error_m=tracking_error_m,
         )
         active = np.flatnonzero(self.rows.active)
         self._names = [self.rows.names[int(i)] for i in active]

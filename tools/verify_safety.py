@@ -54,6 +54,7 @@ _SUMMED = (
     "episodes_with_failure",
     "interventions",
     "brakes",
+    "backups",
     "successes",
     "tracking_exceeded",
     "contact_steps",
@@ -71,6 +72,8 @@ class Counts:
     episodes_with_failure: int = 0
     interventions: int = 0
     brakes: int = 0
+    backups: int = 0
+    """Cycles in which the monitor refused a setpoint and the layer followed the last verified stop."""
     min_clearance_m: float = math.inf
     successes: int = 0
     max_tracking_error_m: float = 0.0
@@ -128,6 +131,7 @@ class Counts:
             "min_clearance_m": None if math.isinf(self.min_clearance_m) else self.min_clearance_m,
             "intervention_rate": self.interventions / max(1, self.physics_steps),
             "brakes": self.brakes,
+            "backups": self.backups,
             "success_rate": self.successes / n,
             "cycle_compute_us": _hist_percentiles(self.compute_hist, self.compute_max_us),
             "max_tracking_error_m": self.max_tracking_error_m,
@@ -244,6 +248,7 @@ def run_episode(
         r = layer.step(v_nom, physics.data.qpos[:N_JOINTS].copy(), physics.data.qvel[:N_JOINTS].copy())
         c.add_compute(r.compute_s * 1e6)
         c.interventions += int(r.intervened)
+        c.backups += int(r.backup)
         sp = r.setpoint
         drive_to_setpoint(physics, sp)
         c.physics_steps += 1
@@ -341,6 +346,7 @@ def verify(
         "duration_s": duration_s,
         "policy_sha256": _sha256(policy_path) if policy_path else None,
         "chunk_size": chunk_size,
+        "code_sha256": code_fingerprint(),
     }
     done: dict[int, dict] = {}
     if parts_dir is not None:
@@ -402,6 +408,7 @@ def verify(
     report["families"] = list(families)
     report["seed"] = seed
     report["duration_s"] = duration_s
+    report["code_sha256"] = meta["code_sha256"]
     report["per_policy"] = {k: v.report() for k, v in per.items()}
     report["config"] = {
         "clearance_margin_m": cfg.clearance_margin_m,
@@ -411,6 +418,23 @@ def verify(
         "cycle_s": cfg.cycle_s,
     }
     return report
+
+
+_VERIFIED_CODE = ("core", "safety", "sim", "tools/verify_safety.py")
+
+
+def code_fingerprint() -> str:
+    """One hash of the sources a verification's figures depend on (the layer, the task, the counting):
+    chunks computed by other code are refused rather than merged into one report."""
+    import hashlib
+
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for entry in _VERIFIED_CODE:
+        path = root / entry
+        for f in sorted(path.rglob("*.py")) if path.is_dir() else [path]:
+            h.update(str(f.relative_to(root)).encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()
 
 
 def _sha256(path: Path) -> str:
@@ -474,7 +498,8 @@ def main(
     print(
         f"largest tracking error {1000 * r['max_tracking_error_m']:.1f} mm (budget "
         f"{1000 * r['config']['tracking_error_m']:.0f} mm, exceeded on {r['tracking_exceeded']} steps); "
-        f"brakes {r['brakes']}: " + ", ".join(f"{k} {v}" for k, v in r["brake_causes"].items())
+        f"monitor backups {r['backups']} cycles; brakes {r['brakes']}: "
+        + ", ".join(f"{k} {v}" for k, v in r["brake_causes"].items())
     )
     failures = r["clearance_violations"] + r["collisions"] + r["limit_violations"] + r["tracking_exceeded"]
     return 0 if failures == 0 else 1

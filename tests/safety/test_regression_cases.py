@@ -51,9 +51,12 @@ def test_stored_case(i):
     assert r.status != FilterStatus.FALLBACK, r.reason
     v = r.command_rad_s
     assert np.all(np.isfinite(v)) and np.all(np.abs(v) <= DQ_MAX_RAD_S + 1e-9)
-    assert np.all(np.abs(v - v_prev) <= 3 * DDQ_MAX_RAD_S2 * f.cfg.cycle_s + 1e-9)
-    *_, lo, hi, _, _ = f._cycle(q, v_prev, v_nom, dq, ddq, *f._cycle._args[5:])
-    assert np.all(v >= lo - 1e-9) and np.all(v <= hi + 1e-9)
+    if r.stop_cycle:  # the stop look-ahead: zero for one cycle, the setpoint follows its own stop
+        assert not v.any()
+    else:
+        assert np.all(np.abs(v - v_prev) <= 3 * DDQ_MAX_RAD_S2 * f.cfg.cycle_s + 1e-9)
+        *_, lo, hi, _, _ = f._cycle(q, v_prev, v_nom, dq, ddq, *f._cycle._args[5:])
+        assert np.all(v >= lo - 1e-9) and np.all(v <= hi + 1e-9)
     # The whole layer from that setpoint: a finite, in-limit setpoint, or a brake with a cause.
     layer.rearm(q, dq)
     out = layer.step(v_nom)

@@ -88,9 +88,11 @@ def test_solved_results_satisfy_every_constraint(qp, offset, cmd, v_prev):
         assert r.reason and not r.command_rad_s.any()
         return
     v = r.command_rad_s
-    _, _, rows, rhs, rhs_braking, _, _, _, lo, hi, _, _ = qp._cycle(
-        q, v_prev, cmd, v_prev, np.zeros(6), KIN.tool_params, qp._cycle._args[6], qp._cycle._args[7]
-    )
+    if r.stop_cycle:  # the stop look-ahead: zero for one cycle, the setpoint follows its own stop
+        assert not v.any() and r.active == "stop look-ahead"
+        return
+    out = qp._cycle(q, v_prev, cmd, v_prev, np.zeros(6), *qp._cycle._args[5:])
+    _, _, rows, rhs, rhs_braking, _, _, _, lo, hi, _, _ = out
     assert np.all(v >= lo - 1e-9) and np.all(v <= hi + 1e-9)
     # Every barrier row, in the QP's variables (unit-norm rows, u = (v - v_prev) / (a dt)), holds to
     # the solver's tolerance; rows left out of the QP could not bind anywhere in the box.
@@ -214,8 +216,9 @@ def test_a_joint_accelerating_toward_its_limit_brakes_in_time():
 
 def test_the_filters_stop_displacement_matches_ruckigs_stop():
     # The stop barrier and the look-ahead place the stop's end with `_stop_displacement`; the monitor
-    # checks Ruckig's true jerk-limited stop. Short of it by more than a few mrad, setpoints the filter
-    # passes are refused (the trapezoid ramp it replaced was short by up to 6.6 mrad on the wrist).
+    # checks Ruckig's true jerk-limited stop. Short of it, setpoints the filter passes are refused;
+    # long of it (the estimate before, for a joint already braking: up to 0.15 rad), the filter
+    # guards a pose the arm never reaches. Half the states are slow, where over-braking is common.
     import casadi as ca
     import ruckig
 
@@ -228,10 +231,40 @@ def test_the_filters_stop_displacement_matches_ruckigs_stop():
     inp.max_velocity = list(DQ_MAX_RAD_S * 1.01)
     inp.max_acceleration, inp.max_jerk = list(DDQ_MAX_RAD_S2), list(DDDQ_MAX_RAD_S3)
     rng = np.random.default_rng(0)
-    for _ in range(500):
-        dq, ddq = rng.uniform(-1, 1, 6) * DQ_MAX_RAD_S, rng.uniform(-1, 1, 6) * DDQ_MAX_RAD_S2
+    for k in range(500):
+        slow = rng.random() ** 2 if k % 2 else 1.0
+        dq, ddq = rng.uniform(-1, 1, 6) * DQ_MAX_RAD_S * slow, rng.uniform(-1, 1, 6) * DDQ_MAX_RAD_S2
         inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0] * 6, dq.tolist(), ddq.tolist()
         otg.calculate(inp, tr)
         end = np.array(tr.at_time(tr.duration)[0])
         est = np.array(_stop_displacement(ca.DM(dq), ca.DM(ddq), ca.DM(DDQ_MAX_RAD_S2), ca.DM(DDDQ_MAX_RAD_S3)))
-        assert np.all(np.abs(end) - np.sign(end) * est.ravel() < 2.5e-3)
+        np.testing.assert_allclose(est.ravel(), end, atol=1e-9)
+
+
+def test_a_monitor_refusal_follows_the_verified_stop_then_latches():
+    # A state whose stop runs into a clearance: the monitor refuses every setpoint from it. The layer
+    # sends the next point of the stop (the backup) without latching, and latches the brake after
+    # `monitor_backup_cycles` refusals in a row.
+    cfg = SafetyConfig(time_limit_s=1.0, monitor_backup_cycles=10)
+    lay = SafetyLayer(KIN, SCENE, position_uncertainty_m=SC.position_uncertainty_m, target_conductor=TC, config=cfg)
+    rng = np.random.default_rng(0)
+    for _ in range(2000):
+        q = HOME_Q_RAD + rng.uniform(-0.5, 0.5, 6)
+        dq = rng.uniform(-0.8, 0.8, 6) * DQ_MAX_RAD_S
+        rest, fast = Setpoint(q, np.zeros(6), np.zeros(6)), Setpoint(q, dq, np.zeros(6))
+        if lay.monitor.check(rest, rest).ok and not lay.monitor.check(fast, fast).ok:
+            break
+    else:
+        pytest.fail("no state with a refused stop found")
+    lay.rearm(q, dq)
+    stop = JerkLimitedSmoother(cfg.cycle_s)
+    stop.reset(q, dq)
+    for _ in range(cfg.monitor_backup_cycles - 1):
+        r = lay.step(dq)
+        expected = stop.step(np.zeros(6))[1]
+        assert r.backup and not r.braking and not lay.braking
+        np.testing.assert_allclose(r.setpoint.q_rad, expected.q_rad, atol=1e-12)
+        np.testing.assert_allclose(r.setpoint.dq_rad_s, expected.dq_rad_s, atol=1e-12)
+    assert lay.backups == cfg.monitor_backup_cycles - 1
+    r = lay.step(dq)
+    assert r.braking and not r.backup and r.cause.startswith("monitor: clearance")
