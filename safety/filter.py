@@ -284,8 +284,15 @@ def _cycle_function(kin: Kinematics, n_hazards: int, n_active: int, active: np.n
     room_hi = ca.fmax(0.0, ca.DM(Q_MAX_RAD) - buf - arm.q)
     room_lo = ca.fmax(0.0, arm.q - ca.DM(Q_MIN_RAD) - buf)
     k = cfg.acceleration_hard_factor  # the QP's hard cap on one cycle's change (see SafetyFilter)
-    hi = ca.fmin(ca.fmin(ca.DM(DQ_MAX_RAD_S), v_prev + k * da), stop_speed(room_hi, a_dm, j_dm, ca.sqrt))
-    lo = ca.fmax(ca.fmax(-ca.DM(DQ_MAX_RAD_S), v_prev - k * da), -stop_speed(room_lo, a_dm, j_dm, ca.sqrt))
+    speed_hi = ca.fmin(ca.DM(DQ_MAX_RAD_S), stop_speed(room_hi, a_dm, j_dm, ca.sqrt))
+    speed_lo = ca.fmax(-ca.DM(DQ_MAX_RAD_S), -stop_speed(room_lo, a_dm, j_dm, ca.sqrt))
+    hi = ca.fmin(speed_hi, v_prev + k * da)
+    lo = ca.fmax(speed_lo, v_prev - k * da)
+    # A reference faster toward a limit than its stopping speed by more than the box (after a cycle
+    # on the stop, the reference is the setpoint's velocity, which lags): the speed bound wins, and
+    # the smoother brakes toward it within its own limits.
+    lo = ca.if_else(v_prev - k * da > speed_hi, hi, lo)
+    hi = ca.if_else(v_prev + k * da < speed_lo, lo, hi)
 
     # One cycle's look-ahead at the joint limits: the speed bound above assumes the setpoint's
     # acceleration can still be turned, but a setpoint accelerating at full rate toward a limit can be
