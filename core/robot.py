@@ -78,6 +78,9 @@ ARMATURE_KG_M2 = np.array([3.0, 3.0, 1.0, 0.3, 0.3, 0.3])
 DAMPING_NM_S = np.array([2.0, 2.0, 1.0, 0.3, 0.3, 0.3])
 FRICTION_NM = np.array([3.0, 3.0, 2.0, 0.6, 0.6, 0.6])
 SERVO_KV_NM_S = np.array([600.0, 600.0, 300.0, 40.0, 40.0, 40.0])
+DRIVE_POSITION_GAIN_PER_S = 60.0
+"""The drives' position loop: velocity input = setpoint velocity + this x (setpoint - measured position).
+The simulated CiA 402 drives, verify-safety and the task's jerk-limited command path all use it."""
 
 SHOULDER_OFFSET_M = 0.220941  # [URDF] lateral offset of the upper-arm tube along joint 2's axis
 ELBOW_OFFSET_M = -0.1719  # [URDF] lateral offset back from upper arm to forearm

@@ -31,6 +31,11 @@ class TrainConfig:
     """Run folder: config, logs, checkpoints, evaluation."""
     preset: Literal["default", "paper"] = "default"
     """Hyper-parameter preset applied before any other option."""
+    jerk_limited: bool = True
+    """Train with the controller's command path (`TaskConfig.jerk_limited`): the commands reach the
+    joints through the jerk-limited smoother the safety layer uses. The policies shipped before this
+    option were trained with the 50 ms acceleration clip alone; under the jerk limits the paper policy
+    fell from 93 % to 22 % success on 60 episodes (70 % collisions). False restores that."""
     total_steps: int = 600_000
     """Environment steps to train for. 600k took 79 min (paper) and 86 min (liveline) with a second
     training run on the other core of this 2-core machine; eval.csv shows where a run stood at 60 min."""

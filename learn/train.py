@@ -167,7 +167,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.torch_threads)
     rng = np.random.default_rng(cfg.seed)
-    task_config = TaskConfig()
+    task_config = TaskConfig(jerk_limited=cfg.jerk_limited)
     env = make_env(episode_source_for(cfg), task_config, seed=cfg.seed)
     agent = make_agent(cfg)
     replay = make_replay(

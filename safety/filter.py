@@ -21,7 +21,7 @@ rows able to bind than the block holds is a FALLBACK, never a silently dropped c
 
 Only OSQP's "solved" is used. Anything else (infeasible, inaccurate, iteration or time limit), a
 non-finite input, or bounds that cannot all hold returns FALLBACK: the caller brakes to rest
-(`safety.smoothing`). Nothing here raises inside the cycle.
+(`core.smoothing`). Nothing here raises inside the cycle.
 """
 
 from __future__ import annotations

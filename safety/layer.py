@@ -26,9 +26,9 @@ import numpy as np
 from core.kinematics import Kinematics
 from core.robot import N_JOINTS
 from core.scene import SceneGeometry
+from core.smoothing import JerkLimitedSmoother, Setpoint, SmoothStatus
 from safety.filter import FilterResult, FilterStatus, SafetyConfig, SafetyFilter
 from safety.monitor import Monitor, MonitorResult
-from safety.smoothing import JerkLimitedSmoother, Setpoint, SmoothStatus
 
 
 @dataclass(frozen=True)

@@ -22,8 +22,8 @@ from core.compiled import CompiledFunction
 from core.kinematics import Kinematics
 from core.robot import DDDQ_MAX_RAD_S3, DDQ_MAX_RAD_S2, DQ_MAX_RAD_S, N_JOINTS, Q_MAX_RAD, Q_MIN_RAD
 from core.scene import SceneGeometry
+from core.smoothing import Setpoint
 from safety.constraints import ClearanceRows, rows_sx
-from safety.smoothing import Setpoint
 
 _TOL = 1e-6
 

@@ -43,14 +43,14 @@ from core.can_frames import (
     rad_to_counts,
     unpack_command,
 )
-from core.robot import DQ_MAX_RAD_S, N_JOINTS, Q_MAX_RAD, Q_MIN_RAD
+from core.robot import DQ_MAX_RAD_S, DRIVE_POSITION_GAIN_PER_S, N_JOINTS, Q_MAX_RAD, Q_MIN_RAD
 from core.scenario import Scenario
 from sim.mjcf import build_mjcf
 
 EMCY_FOLLOWING_ERROR = 0x8611
 EMCY_POSITION_LIMIT = 0x8612  # "software position limit" (manufacturer use of the 0x86xx range)
 EMCY_HEARTBEAT = 0x8130
-POSITION_GAIN_PER_S = 60.0
+POSITION_GAIN_PER_S = DRIVE_POSITION_GAIN_PER_S
 
 
 @dataclass

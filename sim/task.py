@@ -23,9 +23,10 @@ from dm_env import specs
 
 from core.kinematics import Kinematics
 from core.observation import LAYOUT, N_ARM, ObservationBuilder
-from core.robot import DDQ_MAX_RAD_S2, DQ_MAX_RAD_S, N_JOINTS, RobotDescription
+from core.robot import DDQ_MAX_RAD_S2, DQ_MAX_RAD_S, DRIVE_POSITION_GAIN_PER_S, N_JOINTS, RobotDescription
 from core.scenario import Episode, Scenario
 from core.scene import SceneGeometry
+from core.smoothing import JerkLimitedSmoother, SmoothStatus
 from sim.episodes import EpisodeSource
 from sim.mjcf import build_mjcf
 
@@ -88,12 +89,19 @@ class TaskConfig:
     time_limit_s: float = 10.0
     """An episode not finished by then is incomplete (200 policy steps)."""
     success_tolerance_m: float = 0.05
+    """Tip within this distance of the target is success."""
     acceleration_limited: bool = True
     """The applied velocity command changes by at most one control period of the joints' acceleration
     limits per step (what the safety layer's smoothing allows a controller to send). Without it a
     policy learns accelerations the UR10 cannot make: the paper policy trained so reached 92.5 % of 40
     episodes alone and 7.5 % with this limit (85 % collisions)."""
-    """Tip within this distance of the target is success."""
+    jerk_limited: bool = True
+    """The command reaches the joints as the controller sends it: every physics step the setpoint
+    moves toward the policy's command through `core.smoothing` (Ruckig, the joints' velocity,
+    acceleration and jerk limits, the safety layer's own smoother), and the drives' position loop
+    follows it. With this on, `acceleration_limited` is implied. A policy trained without it meets a
+    command lag it has never seen behind the safety layer: the 50 ms acceleration clip turns a
+    0.2 rad/s change around in one step, the jerk limits take 0.14 s."""
     sim2real: SimToReal = field(default_factory=SimToReal)
     reward: RewardConfig = field(default_factory=RewardConfig)
 
@@ -200,6 +208,12 @@ class LiveLineReach(base.Task):
         self._target_conductor = self.surveyed.conductor_index(episode.target_conductor)
         self._queue = collections.deque([np.zeros(N_JOINTS)] * cfg.action_delay_steps)
         self._last_command = np.zeros(N_JOINTS)
+        if self.config.jerk_limited:
+            if not isinstance(physics, CommandedPhysics):
+                raise TypeError("TaskConfig.jerk_limited needs the task's CommandedPhysics (sim.task.make_env)")
+            self._smoother = JerkLimitedSmoother(physics.timestep())
+            self._smoother.reset(episode.q0_rad)
+            self._command = np.zeros(N_JOINTS)
         self.outcome = Outcome.RUNNING
         self._reward = 0.0
         self._prev_distance = None
@@ -214,6 +228,13 @@ class LiveLineReach(base.Task):
         command = np.where(np.isfinite(a), np.clip(a, -1.0, 1.0), 0.0) * DQ_MAX_RAD_S
         self._queue.append(command)
         applied = self._queue.popleft()
+        if self.config.jerk_limited:
+            # The setpoints move toward it every physics step of this control step, and only then:
+            # tools that step the physics themselves (verify-safety, the layer in the loop) set the
+            # drives' input on their own.
+            self._command = applied
+            physics.before_substep = self._follow_setpoint
+            return
         if self.config.acceleration_limited:
             step = DDQ_MAX_RAD_S2 * self.config.control_timestep_s
             applied = np.clip(applied, physics.data.ctrl - step, physics.data.ctrl + step)
@@ -223,7 +244,21 @@ class LiveLineReach(base.Task):
         # policy's own last output is not what the arm does.
         self._last_command = applied.copy()
 
+    def _follow_setpoint(self, physics: mujoco.Physics) -> None:
+        """Before each physics step: the next jerk-limited setpoint toward the command, and the drives'
+        position loop on it (what the controller and the simulated drives do every cycle)."""
+        status, sp = self._smoother.step(self._command)
+        if status != SmoothStatus.OK:  # cannot happen with a finite command; hold still if it does
+            physics.data.ctrl[:] = 0.0
+            return
+        q = physics.data.qpos[:N_JOINTS]
+        v = sp.dq_rad_s + DRIVE_POSITION_GAIN_PER_S * (sp.q_rad - q)
+        physics.data.ctrl[:] = np.clip(v, -DQ_MAX_RAD_S, DQ_MAX_RAD_S)
+
     def after_step(self, physics: mujoco.Physics) -> None:
+        if self.config.jerk_limited:
+            physics.before_substep = None
+            self._last_command = self._smoother.state.dq_rad_s.copy()  # the setpoint velocity sent last
         self._evaluate(physics)
 
     def _evaluate(self, physics: mujoco.Physics) -> None:
@@ -314,11 +349,27 @@ class LiveLineReach(base.Task):
         return None
 
 
+class CommandedPhysics(mujoco.Physics):
+    """MuJoCo physics with a hook before every physics step. dm_control sets the control once per
+    control step and then steps the physics n times; a controller updates it every cycle."""
+
+    before_substep = None
+    """Called with the physics before each step, when set."""
+
+    def step(self, nstep: int = 1) -> None:
+        if self.before_substep is None:
+            super().step(nstep)
+            return
+        for _ in range(nstep):
+            self.before_substep(self)
+            super().step(1)
+
+
 def make_env(source: EpisodeSource, config: TaskConfig | None = None, seed: int | None = None) -> control.Environment:
     """A dm_control Environment of the task (the physics is rebuilt per scene inside the task)."""
     config = config or TaskConfig()
     scenario, _ = _peek(source)
-    physics = mujoco.Physics.from_xml_string(build_mjcf(scenario))
+    physics = CommandedPhysics.from_xml_string(build_mjcf(scenario))
     task = LiveLineReach(source, config, random=seed)
     return control.Environment(
         physics,

@@ -35,7 +35,8 @@ THIRD_PARTY = {
 # What each package may import beyond the standard library. jsonschema/yaml read scenario files at
 # the boundary of core; dm_env is dm_control's own spec package; rendering and plotting are sim's.
 ALLOWED = {
-    "core": {"core", "numpy", "casadi", "jsonschema", "yaml"},
+    # ruckig: the jerk-limited command path that the task and the safety layer share (core.smoothing).
+    "core": {"core", "numpy", "casadi", "ruckig", "jsonschema", "yaml"},
     "sim": {
         "core",
         "sim",

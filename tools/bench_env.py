@@ -66,22 +66,28 @@ def main(steps: int = 2000, repeats: int = 5, scenario_name: str = "liveline") -
     scenario = default_scenario(scenario_name)
     cfg = TaskConfig()
     task_env = make_env(ListedEpisodes(scenario), cfg, seed=0)
+    # The same task with the commands acceleration-clipped once per step instead of jerk-limited
+    # every physics step: the cost of the controller's command path.
+    clip_env = make_env(ListedEpisodes(scenario), TaskConfig(jerk_limited=False), seed=0)
     bare_env = _bare_env(scenario, cfg.control_timestep_s, cfg.time_limit_s)
     rng = np.random.default_rng(0)
-    _time_steps(task_env, 200, rng), _time_steps(bare_env, 200, rng)  # warm up
-    task_t, bare_t = [], []
+    _time_steps(task_env, 200, rng), _time_steps(clip_env, 200, rng), _time_steps(bare_env, 200, rng)  # warm up
+    task_t, clip_t, bare_t = [], [], []
     for _ in range(repeats):
         task_t.append(_time_steps(task_env, steps, rng))
+        clip_t.append(_time_steps(clip_env, steps, rng))
         bare_t.append(_time_steps(bare_env, steps, rng))
-    task_t, bare_t = np.concatenate(task_t) * 1e6, np.concatenate(bare_t) * 1e6
+    task_t, clip_t, bare_t = (np.concatenate(t) * 1e6 for t in (task_t, clip_t, bare_t))
     substeps = round(cfg.control_timestep_s / task_env.physics.timestep())
     print(f"scenario {scenario.name}: {substeps} physics substeps of {task_env.physics.timestep() * 1e3:g} ms a step")
-    print(f"{'variant':<14}{'median us':>11}{'p99 us':>10}{'steps/s':>10}")
-    for name, t in (("LiveLineReach", task_t), ("bare dm_env", bare_t)):
-        print(f"{name:<14}{np.median(t):>11.1f}{np.percentile(t, 99):>10.1f}{1e6 / np.median(t):>10.0f}")
-    med_task, med_bare = np.median(task_t), np.median(bare_t)
+    print(f"{'variant':<22}{'median us':>11}{'p99 us':>10}{'steps/s':>10}")
+    variants = (("LiveLineReach", task_t), ("  acceleration clip", clip_t), ("bare dm_env", bare_t))
+    for name, t in variants:
+        print(f"{name:<22}{np.median(t):>11.1f}{np.percentile(t, 99):>10.1f}{1e6 / np.median(t):>10.0f}")
+    med_task, med_clip, med_bare = np.median(task_t), np.median(clip_t), np.median(bare_t)
     share = (med_task - med_bare) / med_task
     print(f"ratio task/bare (median): {med_task / med_bare:.3f}; task's own work: {share * 100:.1f} % of a step")
+    print(f"ratio jerk-limited/acceleration clip (median): {med_task / med_clip:.3f}")
     return 0
 
 

@@ -7,9 +7,9 @@ from core.kinematics import Kinematics
 from core.observation import ObservationBuilder
 from core.robot import DDDQ_MAX_RAD_S3, DDQ_MAX_RAD_S2, DQ_MAX_RAD_S, HOME_Q_RAD, Q_MAX_RAD, RobotDescription
 from core.scene import SceneGeometry
+from core.smoothing import JerkLimitedSmoother, Setpoint
 from safety.filter import FilterStatus, SafetyConfig, SafetyFilter
 from safety.layer import SafetyLayer
-from safety.smoothing import JerkLimitedSmoother, Setpoint
 from sim.episodes import default_scenario
 
 SC = default_scenario("liveline")

@@ -117,7 +117,8 @@ def test_conductor_jitter_stays_within_the_uncertainty():
 
 
 def test_action_delay_of_one_step():
-    cfg = TaskConfig(sim2real=NO_RANDOMIZATION.__class__(**{**NO_RANDOMIZATION.__dict__, "action_delay_steps": 1}))
+    sim2real = NO_RANDOMIZATION.__class__(**{**NO_RANDOMIZATION.__dict__, "action_delay_steps": 1})
+    cfg = TaskConfig(sim2real=sim2real, jerk_limited=False)
     env = make_env(FixedEpisode(default_scenario("paper"), 0), cfg, seed=0)
     env.reset()
     env.step(np.full(6, 0.5))
@@ -129,7 +130,8 @@ def test_action_delay_of_one_step():
 def test_applied_command_is_acceleration_limited():
     from core.robot import DDQ_MAX_RAD_S2, DQ_MAX_RAD_S
 
-    env = make_env(FixedEpisode(default_scenario("paper"), 0), TaskConfig(sim2real=NO_RANDOMIZATION), seed=0)
+    cfg = TaskConfig(sim2real=NO_RANDOMIZATION, jerk_limited=False)
+    env = make_env(FixedEpisode(default_scenario("paper"), 0), cfg, seed=0)
     env.reset()
     step = DDQ_MAX_RAD_S2 * env.task.config.control_timestep_s
     for k in range(1, 4):  # full speed asked at once: the command ramps at the acceleration limit
@@ -137,7 +139,7 @@ def test_applied_command_is_acceleration_limited():
         assert np.allclose(env.physics.data.ctrl, np.minimum(k * step, DQ_MAX_RAD_S))
     free = make_env(
         FixedEpisode(default_scenario("paper"), 0),
-        TaskConfig(sim2real=NO_RANDOMIZATION, acceleration_limited=False),
+        TaskConfig(sim2real=NO_RANDOMIZATION, acceleration_limited=False, jerk_limited=False),
         seed=0,
     )
     free.reset()
@@ -154,16 +156,48 @@ def test_observation_carries_the_command_sent_to_the_drives():
     for _ in range(3):
         ts = env.step(np.ones(6))
         sent = ts.observation["observation"][SLICES["last_command_rad_s"]]
-        # The ramped command the drives run, not the policy's full-speed request.
-        np.testing.assert_allclose(sent, env.physics.data.ctrl, atol=1e-6)
+        # The smoothed setpoint velocity the drives run, not the policy's full-speed request.
+        np.testing.assert_allclose(sent, env.task._smoother.state.dq_rad_s, atol=1e-6)
         assert np.all(sent < 0.5 * DQ_MAX_RAD_S)
+
+
+def test_commands_reach_the_joints_jerk_limited():
+    # Every physics step the setpoint moves toward the command as the controller's smoother moves it,
+    # and the joints follow it through the drives' position loop.
+    from core.robot import DDDQ_MAX_RAD_S3, DDQ_MAX_RAD_S2, DQ_MAX_RAD_S
+    from core.smoothing import JerkLimitedSmoother
+
+    env = make_env(FixedEpisode(default_scenario("paper"), 0), TaskConfig(sim2real=NO_RANDOMIZATION), seed=0)
+    env.reset()
+    dt = env.physics.timestep()
+    ref = JerkLimitedSmoother(dt)
+    ref.reset(env.physics.data.qpos[:6].copy())
+    sub = round(env.task.config.control_timestep_s / dt)
+    velocities = []
+    for _ in range(4):
+        env.step(np.ones(6))
+        for _ in range(sub):
+            sp = ref.step(DQ_MAX_RAD_S)[1]
+        np.testing.assert_allclose(env.task._smoother.state.dq_rad_s, sp.dq_rad_s, atol=1e-9)
+        velocities.append(env.physics.data.qvel[:6].copy())
+    # After 50 ms from rest the jerk limit allows at most j t^2 / 2; the acceleration clip alone gave
+    # a full 50 ms of the acceleration limit at once (4x more on every joint).
+    t = env.task.config.control_timestep_s
+    assert np.all(sp.ddq_rad_s2 <= DDQ_MAX_RAD_S2 + 1e-9)
+    first = np.abs(velocities[0])
+    assert np.all(first <= 0.5 * DDDQ_MAX_RAD_S3 * t * t * 1.5)
+    assert np.all(first < 0.5 * DDQ_MAX_RAD_S2 * t)
+    np.testing.assert_allclose(velocities[-1], sp.dq_rad_s, atol=0.05 * DQ_MAX_RAD_S.max())
+    # The hook is active only inside the task's own steps: a tool stepping the physics sets the input.
+    assert env.physics.before_substep is None
 
 
 def test_nan_action_stops_the_drives():
     env = make_env(FixedEpisode(default_scenario("paper"), 0), TaskConfig(sim2real=NO_RANDOMIZATION), seed=0)
     env.reset()
     env.step(np.full(6, np.nan))
-    assert np.all(env.physics.data.ctrl == 0.0)
+    assert np.all(env.task._command == 0.0)  # the setpoints stay at rest
+    np.testing.assert_allclose(env.task._smoother.state.dq_rad_s, 0.0)
 
 
 @pytest.mark.parametrize("mode", ["single", "random", "episodes"])

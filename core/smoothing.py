@@ -1,5 +1,9 @@
-"""Jerk-limited setpoints with Ruckig: the filtered velocity becomes (position, velocity, acceleration)
+"""Jerk-limited setpoints with Ruckig: a velocity command becomes (position, velocity, acceleration)
 setpoints at the cycle rate, within each joint's velocity, acceleration and jerk limits.
+
+The safety layer smooths its filtered command with it, and the task (`sim.task`, `jerk_limited`)
+passes the policy's command through the same path, so a policy trains against the motion the
+controller will make of its commands. It lives in `core` because both need it.
 
 Velocity control interface: each cycle the target velocity is the filter's command (or zero to brake)
 and Ruckig gives the next state of a time-optimal jerk-limited trajectory toward it. Objects are
@@ -76,25 +80,3 @@ class JerkLimitedSmoother:
             return SmoothStatus.ERROR, s
         self.state = Setpoint(np.array(out.new_position), np.array(out.new_velocity), np.array(out.new_acceleration))
         return SmoothStatus.OK, self.state
-
-
-def braking_positions(start: Setpoint, cycle_s: float, samples: int = 16, *, limit_scale: float = 1.0):
-    """Positions along the jerk-limited stop from `start` (to rest), `samples` of them including the
-    final rest position, and the stop's duration. Used by the monitor."""
-    otg = ruckig.Ruckig(N_JOINTS)
-    inp, traj = ruckig.InputParameter(N_JOINTS), ruckig.Trajectory(N_JOINTS)
-    inp.control_interface = ruckig.ControlInterface.Velocity
-    inp.synchronization = ruckig.Synchronization.No
-    inp.current_position, inp.current_velocity = start.q_rad.tolist(), start.dq_rad_s.tolist()
-    inp.current_acceleration = start.ddq_rad_s2.tolist()
-    inp.target_velocity, inp.target_acceleration = [0.0] * N_JOINTS, [0.0] * N_JOINTS
-    inp.max_velocity = list(DQ_MAX_RAD_S * limit_scale * 1.5)  # the start may sit at the limit
-    inp.max_acceleration = list(DDQ_MAX_RAD_S2 * limit_scale)
-    inp.max_jerk = list(DDDQ_MAX_RAD_S3 * limit_scale)
-    res = otg.calculate(inp, traj)
-    if res not in (ruckig.Result.Working, ruckig.Result.Finished):
-        return None, 0.0
-    duration = traj.duration
-    ts = np.linspace(0.0, duration, samples)
-    pos = np.array([traj.at_time(t)[0] for t in ts])
-    return pos, duration
