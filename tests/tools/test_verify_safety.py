@@ -55,3 +55,16 @@ def test_chunks_of_a_different_verification_are_refused(tmp_path, capsys):
     assert main([*base, "--seed", "2"]) == 2
     err = capsys.readouterr().err
     assert "different verification" in err and "seed 1 -> 2" in err
+
+
+def test_chunks_computed_by_other_code_are_refused(tmp_path, capsys, monkeypatch):
+    import tools.verify_safety as vs
+
+    out = tmp_path / "r.json"
+    args = ["verify-safety", "--episodes", "1", "--duration-s", "0.1", "--seed", "1", "--json", str(out)]
+    assert main(args) == 0
+    fingerprint = vs.code_fingerprint()
+    assert json.loads(out.read_text())["code_sha256"] == fingerprint
+    monkeypatch.setattr(vs, "code_fingerprint", lambda: "0" * 64)  # as if the layer had been edited since
+    assert main(args) == 2
+    assert "code_sha256" in capsys.readouterr().err
