@@ -49,6 +49,7 @@ class JerkLimitedSmoother:
         inp.max_acceleration = list(DDQ_MAX_RAD_S2 * limit_scale)
         inp.max_jerk = list(DDDQ_MAX_RAD_S3 * limit_scale)
         inp.target_acceleration = [0.0] * N_JOINTS
+        self._trajectory = ruckig.Trajectory(N_JOINTS)
         self.state = Setpoint(np.zeros(N_JOINTS), np.zeros(N_JOINTS), np.zeros(N_JOINTS))
 
     def reset(
@@ -80,3 +81,28 @@ class JerkLimitedSmoother:
             return SmoothStatus.ERROR, s
         self.state = Setpoint(np.array(out.new_position), np.array(out.new_velocity), np.array(out.new_acceleration))
         return SmoothStatus.OK, self.state
+
+    def steps_toward(self, target_velocity_rad_s: np.ndarray, n: int) -> tuple[SmoothStatus, np.ndarray, np.ndarray]:
+        """The next `n` setpoints toward a target held for all of them (positions and velocities, n x 6
+        each), from one trajectory: what `n` calls of `step` give (a time-optimal trajectory toward a
+        fixed target continues itself; tested), at a twentieth of the cost. The last becomes the state."""
+        s, inp = self.state, self._inp
+        target = np.asarray(target_velocity_rad_s, float)
+        if not np.all(np.isfinite(target)):
+            return SmoothStatus.ERROR, np.empty((0, N_JOINTS)), np.empty((0, N_JOINTS))
+        inp.current_position = s.q_rad.tolist()
+        inp.current_velocity = s.dq_rad_s.tolist()
+        inp.current_acceleration = s.ddq_rad_s2.tolist()
+        inp.target_velocity = np.clip(target, -DQ_MAX_RAD_S, DQ_MAX_RAD_S).tolist()
+        traj = self._trajectory
+        try:
+            res = self._otg.calculate(inp, traj)
+        except (RuntimeError, ValueError):
+            res = None
+        if res not in (ruckig.Result.Working, ruckig.Result.Finished):
+            return SmoothStatus.ERROR, np.empty((0, N_JOINTS)), np.empty((0, N_JOINTS))
+        samples = [traj.at_time((k + 1) * self.cycle_s) for k in range(n)]
+        q = np.array([p for p, _, _ in samples])
+        dq = np.array([v for _, v, _ in samples])
+        self.state = Setpoint(q[-1].copy(), dq[-1].copy(), np.array(samples[-1][2]))
+        return SmoothStatus.OK, q, dq

@@ -15,6 +15,7 @@ import math
 from dataclasses import dataclass, field
 from enum import IntEnum
 
+import mujoco as raw_mujoco
 import numpy as np
 from dm_control import mujoco
 from dm_control.rl import control
@@ -213,7 +214,6 @@ class LiveLineReach(base.Task):
                 raise TypeError("TaskConfig.jerk_limited needs the task's CommandedPhysics (sim.task.make_env)")
             self._smoother = JerkLimitedSmoother(physics.timestep())
             self._smoother.reset(episode.q0_rad)
-            self._command = np.zeros(N_JOINTS)
         self.outcome = Outcome.RUNNING
         self._reward = 0.0
         self._prev_distance = None
@@ -229,10 +229,16 @@ class LiveLineReach(base.Task):
         self._queue.append(command)
         applied = self._queue.popleft()
         if self.config.jerk_limited:
-            # The setpoints move toward it every physics step of this control step, and only then:
-            # tools that step the physics themselves (verify-safety, the layer in the loop) set the
-            # drives' input on their own.
-            self._command = applied
+            # The setpoints of this control step's physics steps toward it (one per step), followed
+            # by the drives only inside this step: tools that step the physics themselves
+            # (verify-safety, the layer in the loop) set the drives' input on their own.
+            n = round(self.config.control_timestep_s / physics.timestep())
+            status, self._plan_q, self._plan_dq = self._smoother.steps_toward(applied, n)
+            if status != SmoothStatus.OK:  # cannot happen with a finite command; hold still if it does
+                self._plan_q = np.repeat(self._smoother.state.q_rad[None], n, axis=0)
+                self._plan_dq = np.zeros((n, N_JOINTS))
+            self._plan_feed = self._plan_dq + DRIVE_POSITION_GAIN_PER_S * self._plan_q  # the loop's fixed part
+            self._plan_k = 0
             physics.before_substep = self._follow_setpoint
             return
         if self.config.acceleration_limited:
@@ -245,15 +251,13 @@ class LiveLineReach(base.Task):
         self._last_command = applied.copy()
 
     def _follow_setpoint(self, physics: mujoco.Physics) -> None:
-        """Before each physics step: the next jerk-limited setpoint toward the command, and the drives'
-        position loop on it (what the controller and the simulated drives do every cycle)."""
-        status, sp = self._smoother.step(self._command)
-        if status != SmoothStatus.OK:  # cannot happen with a finite command; hold still if it does
-            physics.data.ctrl[:] = 0.0
-            return
-        q = physics.data.qpos[:N_JOINTS]
-        v = sp.dq_rad_s + DRIVE_POSITION_GAIN_PER_S * (sp.q_rad - q)
-        physics.data.ctrl[:] = np.clip(v, -DQ_MAX_RAD_S, DQ_MAX_RAD_S)
+        """Before each physics step: the drives' position loop on the next jerk-limited setpoint
+        (what the controller and the simulated drives do every cycle)."""
+        k = min(self._plan_k, len(self._plan_q) - 1)
+        self._plan_k += 1
+        # velocity input = setpoint velocity + gain x (setpoint - measured position)
+        v = self._plan_feed[k] - DRIVE_POSITION_GAIN_PER_S * physics.data.qpos[:N_JOINTS]
+        np.clip(v, -DQ_MAX_RAD_S, DQ_MAX_RAD_S, out=physics.data.ctrl)
 
     def after_step(self, physics: mujoco.Physics) -> None:
         if self.config.jerk_limited:
@@ -360,9 +364,19 @@ class CommandedPhysics(mujoco.Physics):
         if self.before_substep is None:
             super().step(nstep)
             return
-        for _ in range(nstep):
-            self.before_substep(self)
-            super().step(1)
+        model, data = self.model.ptr, self.data.ptr
+        if not self.legacy_step or model.opt.integrator == raw_mujoco.mjtIntegrator.mjINT_RK4:
+            for _ in range(nstep):
+                self.before_substep(self)
+                super().step(1)
+            return
+        # dm_control's step(1), unrolled: mj_step1 has run for the current state, so each physics step
+        # is the hook, mj_step2, mj_step1 (one invalid-state check for the whole control step).
+        with self.check_invalid_state():
+            for _ in range(nstep):
+                self.before_substep(self)
+                raw_mujoco.mj_step2(model, data)
+                raw_mujoco.mj_step1(model, data)
 
 
 def make_env(source: EpisodeSource, config: TaskConfig | None = None, seed: int | None = None) -> control.Environment:

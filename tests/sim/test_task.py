@@ -196,8 +196,7 @@ def test_nan_action_stops_the_drives():
     env = make_env(FixedEpisode(default_scenario("paper"), 0), TaskConfig(sim2real=NO_RANDOMIZATION), seed=0)
     env.reset()
     env.step(np.full(6, np.nan))
-    assert np.all(env.task._command == 0.0)  # the setpoints stay at rest
-    np.testing.assert_allclose(env.task._smoother.state.dq_rad_s, 0.0)
+    np.testing.assert_allclose(env.task._smoother.state.dq_rad_s, 0.0)  # the setpoints stay at rest
 
 
 @pytest.mark.parametrize("mode", ["single", "random", "episodes"])
