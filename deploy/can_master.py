@@ -75,14 +75,29 @@ class CanMaster:
         heartbeat_ms: int = 50,
         consumer_timeout_ms: int = 150,
         log_path: Path | None = None,
+        bus_options: dict | None = None,
+        log_tap: bool = False,
     ) -> None:
+        """`bus_options`: further arguments of python-can's bus (e.g. `port` of `udp_multicast`).
+        `log_tap`: write the candump log from a second, listen-only bus object on the same channel, as a
+        bus analyser would, for buses that do not return a sender's own frames (udp_multicast); else
+        the controller's own bus returns them and logs everything."""
         self.network = canopen.Network()
         self._logger = None
+        self._tap = self._tap_notifier = None
+        options = bus_options or {}
         if log_path is not None:
             self._logger = can.Logger(str(log_path))  # .log: candump format
-            self.network.listeners.append(self._logger)
-        # Own frames come back to the listeners too, so the candump log holds every frame on the bus.
-        self.network.connect(interface=interface, channel=channel, bitrate=bitrate, receive_own_messages=True)
+            if log_tap:
+                self._tap = can.Bus(interface=interface, channel=channel, bitrate=bitrate, **options)
+                self._tap_notifier = can.Notifier(self._tap, [self._logger])
+            else:
+                self.network.listeners.append(self._logger)
+        # Own frames come back to the logger too (unless tapped), so the log holds every frame.
+        echo = self._logger is not None and not log_tap
+        self.network.connect(
+            interface=interface, channel=channel, bitrate=bitrate, receive_own_messages=echo, **options
+        )
         self.bitrate = bitrate
         self.nodes = {i: self.network.add_node(i, str(EDS_PATH)) for i in NODE_IDS}
         self._rx = {i: E2EReceiver(FEEDBACK_BASE + i) for i in NODE_IDS}
@@ -250,6 +265,9 @@ class CanMaster:
         if self._hb_task is not None:
             self._hb_task.stop()
         self.network.disconnect()
+        if self._tap_notifier is not None:
+            self._tap_notifier.stop()
+            self._tap.shutdown()
         if self._logger is not None:
             self._logger.stop()
 

@@ -152,6 +152,7 @@ class SimulatedArm:
         heartbeat_ms: int = 100,
         consumer_timeout_ms: int = 150,
         mode: str = "lockstep",
+        bus_options: dict | None = None,
     ) -> None:
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode must be 'lockstep' or 'realtime', not {mode!r}")
@@ -191,7 +192,7 @@ class SimulatedArm:
         self.min_margin_m = float("inf")
         self.physics_steps = 0
         self.network = canopen.Network()
-        self.network.connect(interface=interface, channel=channel, bitrate=bitrate)
+        self.network.connect(interface=interface, channel=channel, bitrate=bitrate, **(bus_options or {}))
         self.drives: list[Drive] = []
         for j, node_id in enumerate(NODE_IDS):
             node = canopen.LocalNode(node_id, str(EDS_PATH))

@@ -320,6 +320,10 @@ class Hil:
     realtime: the physics runs on the wall clock and the controller on a fixed-rate schedule."""
     faults: Path | None = None
     """A fault plan (YAML) to inject; see tools/faults.py."""
+    arm_process: Literal["auto", "on", "off"] = "auto"
+    """Realtime: the simulated arm in its own process, on python-can's udp_multicast bus over loopback
+    (one interpreter each, as on a real bus); off: both in this process on the virtual bus. auto: on
+    in realtime without a fault plan (fault plans reach into the arm), off otherwise."""
 
     def run(self) -> int:
         from deploy.onnx_policy import PolicyLoadError
@@ -351,8 +355,12 @@ class Hil:
                 plan=plan,
                 mode=self.mode,
                 progress=progress,
+                arm_process=(
+                    self.arm_process == "on"
+                    or (self.arm_process == "auto" and self.mode == "realtime" and plan is None)
+                ),
             )
-        except (PolicyLoadError, FaultPlanError, FileNotFoundError) as exc:
+        except (PolicyLoadError, FaultPlanError, FileNotFoundError, ValueError, RuntimeError) as exc:
             return _err(str(exc))
         print((self.out / "report.md").read_text())
         return 0 if r["invariants_ok"] else 1

@@ -1,4 +1,8 @@
-"""`hotstick hil`: the controller and the simulated arm on one virtual CAN bus, a report at the end.
+"""`hotstick hil`: the controller and the simulated arm on one CAN bus, a report at the end.
+
+Lockstep (and realtime with `--arm-process off`): one process, python-can's in-process virtual bus.
+Realtime by default: the simulated arm in a process of its own, the two on python-can's udp_multicast
+bus over loopback, as a controller and its drives are separate machines on a real bus.
 
     runs/hil/NAME/report.json  report.md  bus.log (candump)  telemetry.npz  *.png
 
@@ -43,6 +47,94 @@ def _short_gil_slices(on: bool, interval_s: float = 2e-4):
         sys.setswitchinterval(old)
 
 
+UDP_GROUP = "239.74.163.2"
+"""Multicast group of the two-process realtime bus (python-can's udp_multicast, over loopback)."""
+
+
+def _free_udp_port() -> int:
+    """A UDP port no socket holds now: one private bus per run, even with runs side by side."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("", 0))
+        return s.getsockname()[1]
+
+
+def _arm_stats(arm: SimulatedArm) -> dict:
+    """What the report needs from the physics side (counted every physics step)."""
+    return {
+        "late_physics_cycles": arm.late_cycles,
+        "physics_steps": arm.physics_steps,
+        "clearance_violations": arm.clearance_violations,
+        "collisions": arm.collisions,
+        "first_collision": arm.first_collision,
+        "limit_violations": arm.limit_violations,
+        "min_clearance_m": arm.min_margin_m if math.isfinite(arm.min_margin_m) else None,
+        "at_rest": bool(np.all(np.abs(arm.physics.data.qvel[:6]) < 1e-2)),
+        "drive_states": [d.state.value for d in arm.drives],
+    }
+
+
+def _arm_process(conn, scenario: dict, k: int, port: int, cycle_s: float) -> None:
+    """The simulated arm in its own interpreter, on the udp_multicast bus, until told to stop; then its
+    counts back through the pipe. A controller and its drives are separate machines: in one process the
+    drives' physics and the controller share one interpreter lock and take turns, on a 2-core machine
+    the largest source of missed deadlines."""
+    from core.scenario import parse_scenario
+
+    try:
+        sc = parse_scenario(scenario)
+        ep = sc.episodes[k]
+        arm = SimulatedArm(
+            sc,
+            ep.q0_rad,
+            interface="udp_multicast",
+            channel=UDP_GROUP,
+            cycle_s=cycle_s,
+            mode="realtime",
+            bus_options={"port": port},
+        )
+        with arm:
+            arm.set_target_conductor(ep.target_conductor)
+            conn.send("ready")
+            conn.recv()  # the controller's run is over
+        conn.send(_arm_stats(arm))
+    except Exception as exc:  # report, do not hang the parent
+        conn.send({"error": f"{type(exc).__name__}: {exc}"})
+
+
+@contextlib.contextmanager
+def _arm_elsewhere(scenario: Scenario, k: int, cycle_s: float):
+    """Start the arm's process; yield (bus arguments for the controller, a function returning the
+    arm's counts once the run is over)."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    ours, theirs = ctx.Pipe()
+    port = _free_udp_port()
+    proc = ctx.Process(target=_arm_process, args=(theirs, scenario.to_dict(), k, port, cycle_s), daemon=True)
+    proc.start()
+    try:
+        msg = ours.recv() if ours.poll(120) else "no answer in 120 s"
+        if msg != "ready":
+            raise RuntimeError(f"the simulated arm's process did not start: {msg}")
+        result: dict = {}
+
+        def finish() -> dict:
+            ours.send("stop")
+            got = ours.recv() if ours.poll(30) else {"error": "no counts in 30 s"}
+            if "error" in got:
+                raise RuntimeError(f"the simulated arm's process failed: {got['error']}")
+            result.update(got)
+            return got
+
+        yield {"interface": "udp_multicast", "channel": UDP_GROUP, "bus_options": {"port": port}}, finish
+    finally:
+        proc.join(timeout=10)
+        if proc.is_alive():
+            proc.kill()
+
+
 def run_episode(
     scenario: Scenario,
     k: int,
@@ -52,70 +144,84 @@ def run_episode(
     cycle_s: float,
     plan: list | None = None,
     mode: str = "lockstep",
+    arm_process: bool = False,
 ) -> dict:
+    """One episode. With `arm_process` (realtime only) the simulated arm runs in its own process and
+    the two meet on python-can's udp_multicast bus over loopback; fault plans need the arm here."""
     ep = scenario.episodes[k]
-    channel = f"hil-{uuid.uuid4().hex[:8]}"  # one private virtual bus per run
     policy = OnnxPolicy(policy_path)
-    with SimulatedArm(scenario, ep.q0_rad, channel=channel, cycle_s=cycle_s, mode=mode) as arm:
-        arm.set_target_conductor(ep.target_conductor)
-        with CanMaster(channel=channel, log_path=out / f"bus-{k}.log") as master:
-            ctl = Controller(scenario, ep, policy, master, cycle_s=cycle_s, mode=mode)
-            injector = None
-            if plan:
-                from tools.faults import Injector
+    if arm_process:
+        if mode != "realtime":
+            raise ValueError("the arm runs in its own process only in realtime mode (lockstep needs no wall clock)")
+        if plan:
+            raise ValueError("fault plans reach into the simulated arm: run them with the arm in this process")
+        with _arm_elsewhere(scenario, k, cycle_s) as (bus, finish):
+            with CanMaster(log_path=out / f"bus-{k}.log", log_tap=True, **bus) as master:
+                ctl = Controller(scenario, ep, policy, master, cycle_s=cycle_s, mode=mode)
+                n0, t_run = len(master.sent_frames), time.perf_counter()
+                with _short_gil_slices(True):
+                    ctl.run(duration_s)
+                run_wall_s = time.perf_counter() - t_run
+                frames = master.sent_frames[n0:]  # the bus load of the run, not of the set-up before it
+            stats = finish()
+        injector = None
+    else:
+        channel = f"hil-{uuid.uuid4().hex[:8]}"  # one private virtual bus per run
+        with SimulatedArm(scenario, ep.q0_rad, channel=channel, cycle_s=cycle_s, mode=mode) as arm:
+            arm.set_target_conductor(ep.target_conductor)
+            with CanMaster(channel=channel, log_path=out / f"bus-{k}.log") as master:
+                ctl = Controller(scenario, ep, policy, master, cycle_s=cycle_s, mode=mode)
+                injector = None
+                if plan:
+                    from tools.faults import Injector
 
-                injector = Injector(plan, arm)
-            t_run = time.perf_counter()
-            with _short_gil_slices(mode == "realtime"):
-                ctl.run(duration_s, fault_hook=injector)
-            run_wall_s = time.perf_counter() - t_run
-            if master.bus_off and mode == "lockstep":
-                # The controller can send nothing more, so no SYNC advances the physics: wait out the
-                # drives' heartbeat consumer (wall clock), then let their clock run while they stop.
-                time.sleep(arm.consumer_timeout_s + 0.05)
-                arm.advance(1.0)
-            frames = list(master.sent_frames)
-        cycles = len(ctl.telemetry.t_s)
-        # Bus time: cycles x period in lockstep; in realtime the wall time the run took (the drives
-        # send on their own clock, enabling included).
-        sim_s = max(cycles, 1) * cycle_s if mode == "lockstep" else run_wall_s
-        heartbeat_bits = 7 * frame_bits_worst_case(1) * sim_s / 0.05  # 6 drives at 100 ms, controller at 50 ms
-        bits = sum(frame_bits_worst_case(n) for _, n in frames) + heartbeat_bits
-        tel = ctl.telemetry.columns()
-        np.savez(out / f"telemetry-{k}.npz", **tel)
-        period = np.diff(tel["wall_s"]) * 1e6
-        return {
-            "episode": k,
-            "overruns": ctl.overruns,
-            "late_physics_cycles": arm.late_cycles,
-            "period_us": period.tolist(),
-            "success": bool(ctl.success),
-            "final_state": ctl.state.value,
-            "cycles": cycles,
-            "physics_steps": arm.physics_steps,
-            "clearance_violations": arm.clearance_violations,
-            "collisions": arm.collisions,
-            "first_collision": arm.first_collision,
-            "limit_violations": arm.limit_violations,
-            "min_clearance_m": arm.min_margin_m if math.isfinite(arm.min_margin_m) else None,
-            "stops": [
-                {
-                    "cycle": s.cycle,
-                    "cause": s.cause,
-                    "reaction_s": None if s.reaction_cycles is None else s.reaction_cycles * cycle_s,
-                }
-                for s in ctl.stops
-            ],
-            "compute_us": tel["compute_us"].tolist(),
-            "bus_bits": bits,
-            "sim_s": sim_s,
-            "rejected_frames": master.fb.rejected,
-            "emcy": master.emcy,
-            "done": ctl.state in (ControllerState.DONE, ControllerState.FAULT),
-            "faults_injected": [] if injector is None else [f.kind for f, _ in injector.injected],
-            "at_rest": bool(np.all(np.abs(arm.physics.data.qvel[:6]) < 1e-2)),
-            "drive_states": [d.state.value for d in arm.drives],
-        }
+                    injector = Injector(plan, arm)
+                n0, t_run = len(master.sent_frames), time.perf_counter()
+                with _short_gil_slices(mode == "realtime"):
+                    ctl.run(duration_s, fault_hook=injector)
+                run_wall_s = time.perf_counter() - t_run
+                if master.bus_off and mode == "lockstep":
+                    # The controller can send nothing more, so no SYNC advances the physics: wait out
+                    # the drives' heartbeat consumer (wall clock), then let their clock run while
+                    # they stop.
+                    time.sleep(arm.consumer_timeout_s + 0.05)
+                    arm.advance(1.0)
+                frames = master.sent_frames[n0:]
+        stats = _arm_stats(arm)
+    cycles = len(ctl.telemetry.t_s)
+    # Bus time: cycles x period in lockstep; in realtime the wall time the run took (the drives
+    # send on their own clock, enabling included).
+    sim_s = max(cycles, 1) * cycle_s if mode == "lockstep" else run_wall_s
+    heartbeat_bits = 7 * frame_bits_worst_case(1) * sim_s / 0.05  # 6 drives at 100 ms, controller at 50 ms
+    bits = sum(frame_bits_worst_case(n) for _, n in frames) + heartbeat_bits
+    tel = ctl.telemetry.columns()
+    np.savez(out / f"telemetry-{k}.npz", **tel)
+    period = np.diff(tel["wall_s"]) * 1e6
+    return {
+        "episode": k,
+        "overruns": ctl.overruns,
+        "period_us": period.tolist(),
+        "success": bool(ctl.success),
+        "final_state": ctl.state.value,
+        "cycles": cycles,
+        **stats,
+        "stops": [
+            {
+                "cycle": s.cycle,
+                "cause": s.cause,
+                "reaction_s": None if s.reaction_cycles is None else s.reaction_cycles * cycle_s,
+            }
+            for s in ctl.stops
+        ],
+        "compute_us": tel["compute_us"].tolist(),
+        "bus_bits": bits,
+        "sim_s": sim_s,
+        "rejected_frames": master.fb.rejected,
+        "emcy": master.emcy,
+        "done": ctl.state in (ControllerState.DONE, ControllerState.FAULT),
+        "faults_injected": [] if injector is None else [f.kind for f, _ in injector.injected],
+        "arm_process": arm_process,
+    }
 
 
 def _plots(out: Path, scenario: Scenario, k: int, bitrate: int, cycle_s: float, load: float) -> None:
@@ -188,11 +294,12 @@ def hil(
     plan: list | None = None,
     mode: str = "lockstep",
     progress=None,
+    arm_process: bool = False,
 ) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     runs = []
     for i, k in enumerate(episodes):
-        runs.append(run_episode(scenario, k, policy, out, duration_s, cycle_s, plan, mode))
+        runs.append(run_episode(scenario, k, policy, out, duration_s, cycle_s, plan, mode, arm_process))
         if progress is not None:
             progress(i + 1, len(episodes), runs[-1])
     compute = np.concatenate([np.array(r["compute_us"]) for r in runs])
@@ -202,6 +309,7 @@ def hil(
         "scenario": scenario.name,
         "policy": str(policy),
         "mode": mode,
+        "arm_process": arm_process,
         "cycle_s": cycle_s,
         "episodes": len(runs),
         "success_rate": sum(r["success"] for r in runs) / len(runs),

@@ -67,14 +67,20 @@ def test_hil_runs_the_whole_path_and_writes_the_report(tmp_path, small_policy):
     assert tel["q_rad"].shape[1] == 6 and len(tel["t_s"]) == r["per_episode"][0]["cycles"]
 
 
-def test_realtime_mode_runs_on_the_wall_clock(tmp_path, small_policy):
-    # The physics on its own clock thread, the controller on a fixed-rate schedule: the report
-    # carries the realtime figures (no wall-clock time is asserted: shared machines are noisy).
+@pytest.mark.parametrize("arm_process", ["off", "on"])
+def test_realtime_mode_runs_on_the_wall_clock(tmp_path, small_policy, arm_process):
+    # The physics on its own clock (a thread here, or a process of its own on the udp_multicast bus),
+    # the controller on a fixed-rate schedule: the report carries the realtime figures (no wall-clock
+    # time is asserted: shared machines are noisy).
     out = tmp_path / "rt"
     args = ["hil", "--policy", str(small_policy), "--scenario", "paper", "--duration-s", "1.0"]
-    code = main([*args, "--mode", "realtime", "--out", str(out)])
+    code = main([*args, "--mode", "realtime", "--arm-process", arm_process, "--out", str(out)])
     r = json.loads((out / "report.json").read_text())
     assert code == 0 and r["invariants_ok"] and r["mode"] == "realtime"
+    assert r["arm_process"] == (arm_process == "on") and r["per_episode"][0]["physics_steps"] > 0
+    # The candump log holds both sides: the controller's commands and SYNC, the drives' feedback.
+    cobs = {line.split()[2].split("#")[0] for line in (out / "bus-0.log").read_text().splitlines()}
+    assert {"080", "201", "181"} <= cobs, sorted(cobs)[:20]
     cycles = r["per_episode"][0]["cycles"]
     assert 0 < cycles <= 250
     tel = np.load(out / "telemetry-0.npz")
