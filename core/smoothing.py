@@ -63,22 +63,29 @@ class JerkLimitedSmoother:
             z.copy() if ddq_rad_s2 is None else np.array(ddq_rad_s2, float),
         )
 
-    def step(self, target_velocity_rad_s: np.ndarray) -> tuple[SmoothStatus, Setpoint]:
-        """Advance one cycle toward the target velocity; the new setpoint becomes the state."""
-        s, inp, out = self.state, self._inp, self._out
+    def _load(self, target_velocity_rad_s: np.ndarray) -> bool:
+        """Put the state and the target into Ruckig's input (False: the target is not finite)."""
+        s, inp = self.state, self._inp
         target = np.asarray(target_velocity_rad_s, float)
         if not np.all(np.isfinite(target)):
-            return SmoothStatus.ERROR, s
+            return False
         inp.current_position = s.q_rad.tolist()
         inp.current_velocity = s.dq_rad_s.tolist()
         inp.current_acceleration = s.ddq_rad_s2.tolist()
         inp.target_velocity = np.clip(target, -DQ_MAX_RAD_S, DQ_MAX_RAD_S).tolist()
+        return True
+
+    def step(self, target_velocity_rad_s: np.ndarray) -> tuple[SmoothStatus, Setpoint]:
+        """Advance one cycle toward the target velocity; the new setpoint becomes the state."""
+        if not self._load(target_velocity_rad_s):
+            return SmoothStatus.ERROR, self.state
+        out = self._out
         try:
-            res = self._otg.update(inp, out)
+            res = self._otg.update(self._inp, out)
         except (RuntimeError, ValueError):
-            return SmoothStatus.ERROR, s
+            return SmoothStatus.ERROR, self.state
         if res not in (ruckig.Result.Working, ruckig.Result.Finished):
-            return SmoothStatus.ERROR, s
+            return SmoothStatus.ERROR, self.state
         self.state = Setpoint(np.array(out.new_position), np.array(out.new_velocity), np.array(out.new_acceleration))
         return SmoothStatus.OK, self.state
 
@@ -86,21 +93,16 @@ class JerkLimitedSmoother:
         """The next `n` setpoints toward a target held for all of them (positions and velocities, n x 6
         each), from one trajectory: what `n` calls of `step` give (a time-optimal trajectory toward a
         fixed target continues itself; tested), at a twentieth of the cost. The last becomes the state."""
-        s, inp = self.state, self._inp
-        target = np.asarray(target_velocity_rad_s, float)
-        if not np.all(np.isfinite(target)):
-            return SmoothStatus.ERROR, np.empty((0, N_JOINTS)), np.empty((0, N_JOINTS))
-        inp.current_position = s.q_rad.tolist()
-        inp.current_velocity = s.dq_rad_s.tolist()
-        inp.current_acceleration = s.ddq_rad_s2.tolist()
-        inp.target_velocity = np.clip(target, -DQ_MAX_RAD_S, DQ_MAX_RAD_S).tolist()
+        none = np.empty((0, N_JOINTS))
+        if not self._load(target_velocity_rad_s):
+            return SmoothStatus.ERROR, none, none
         traj = self._trajectory
         try:
-            res = self._otg.calculate(inp, traj)
+            res = self._otg.calculate(self._inp, traj)
         except (RuntimeError, ValueError):
             res = None
         if res not in (ruckig.Result.Working, ruckig.Result.Finished):
-            return SmoothStatus.ERROR, np.empty((0, N_JOINTS)), np.empty((0, N_JOINTS))
+            return SmoothStatus.ERROR, none, none
         samples = [traj.at_time((k + 1) * self.cycle_s) for k in range(n)]
         q = np.array([p for p, _, _ in samples])
         dq = np.array([v for _, v, _ in samples])

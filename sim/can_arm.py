@@ -50,7 +50,6 @@ from sim.mjcf import build_mjcf
 EMCY_FOLLOWING_ERROR = 0x8611
 EMCY_POSITION_LIMIT = 0x8612  # "software position limit" (manufacturer use of the 0x86xx range)
 EMCY_HEARTBEAT = 0x8130
-POSITION_GAIN_PER_S = DRIVE_POSITION_GAIN_PER_S
 
 
 @dataclass
@@ -123,7 +122,7 @@ class Drive:
             if abs(setpoint - q) > self.following_window_rad:
                 self.fault(EMCY_FOLLOWING_ERROR)
                 return 0.0
-            v = (target - prev) / dt + POSITION_GAIN_PER_S * (setpoint - q)
+            v = (target - prev) / dt + DRIVE_POSITION_GAIN_PER_S * (setpoint - q)
             return float(np.clip(v, -DQ_MAX_RAD_S[j], DQ_MAX_RAD_S[j]))
         if self.state == cia402.State.QUICK_STOP_ACTIVE:
             step = self.quick_stop_decel * dt * (1.0 if new_cycle else 0.0)

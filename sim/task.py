@@ -233,11 +233,10 @@ class LiveLineReach(base.Task):
             # by the drives only inside this step: tools that step the physics themselves
             # (verify-safety, the layer in the loop) set the drives' input on their own.
             n = round(self.config.control_timestep_s / physics.timestep())
-            status, self._plan_q, self._plan_dq = self._smoother.steps_toward(applied, n)
+            status, q_plan, dq_plan = self._smoother.steps_toward(applied, n)
             if status != SmoothStatus.OK:  # cannot happen with a finite command; hold still if it does
-                self._plan_q = np.repeat(self._smoother.state.q_rad[None], n, axis=0)
-                self._plan_dq = np.zeros((n, N_JOINTS))
-            self._plan_feed = self._plan_dq + DRIVE_POSITION_GAIN_PER_S * self._plan_q  # the loop's fixed part
+                q_plan, dq_plan = np.repeat(self._smoother.state.q_rad[None], n, axis=0), np.zeros((n, N_JOINTS))
+            self._plan_feed = dq_plan + DRIVE_POSITION_GAIN_PER_S * q_plan  # the position loop's fixed part
             self._plan_k = 0
             physics.before_substep = self._follow_setpoint
             return
@@ -253,7 +252,7 @@ class LiveLineReach(base.Task):
     def _follow_setpoint(self, physics: mujoco.Physics) -> None:
         """Before each physics step: the drives' position loop on the next jerk-limited setpoint
         (what the controller and the simulated drives do every cycle)."""
-        k = min(self._plan_k, len(self._plan_q) - 1)
+        k = min(self._plan_k, len(self._plan_feed) - 1)
         self._plan_k += 1
         # velocity input = setpoint velocity + gain x (setpoint - measured position)
         v = self._plan_feed[k] - DRIVE_POSITION_GAIN_PER_S * physics.data.qpos[:N_JOINTS]

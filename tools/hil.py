@@ -118,14 +118,12 @@ def _arm_elsewhere(scenario: Scenario, k: int, cycle_s: float):
         msg = ours.recv() if ours.poll(120) else "no answer in 120 s"
         if msg != "ready":
             raise RuntimeError(f"the simulated arm's process did not start: {msg}")
-        result: dict = {}
 
         def finish() -> dict:
             ours.send("stop")
             got = ours.recv() if ours.poll(30) else {"error": "no counts in 30 s"}
             if "error" in got:
                 raise RuntimeError(f"the simulated arm's process failed: {got['error']}")
-            result.update(got)
             return got
 
         yield {"interface": "udp_multicast", "channel": UDP_GROUP, "bus_options": {"port": port}}, finish

@@ -33,10 +33,9 @@ import numpy as np
 
 from core.io import atomic_write_text
 from core.observation import SLICES
-from core.robot import DQ_MAX_RAD_S, N_JOINTS, Q_MAX_RAD, Q_MIN_RAD
+from core.robot import DQ_MAX_RAD_S, DRIVE_POSITION_GAIN_PER_S, N_JOINTS, Q_MAX_RAD, Q_MIN_RAD
 from safety.filter import SafetyConfig
 from safety.layer import SafetyLayer
-from sim.can_arm import POSITION_GAIN_PER_S  # the simulated drives' position loop, the same in HIL
 from sim.episodes import FamilyEpisodes
 from sim.task import TaskConfig, make_env
 
@@ -219,7 +218,7 @@ def drive_to_setpoint(physics, setpoint) -> None:
     """One physics step with the drives following `setpoint` as a position loop would: its velocity
     plus a correction of the following error, within the joints' speed limits."""
     q = physics.data.qpos[:N_JOINTS]
-    cmd = setpoint.dq_rad_s + POSITION_GAIN_PER_S * (setpoint.q_rad - q)
+    cmd = setpoint.dq_rad_s + DRIVE_POSITION_GAIN_PER_S * (setpoint.q_rad - q)
     physics.data.ctrl[:] = np.clip(cmd, -DQ_MAX_RAD_S, DQ_MAX_RAD_S)
     physics.step()
 
