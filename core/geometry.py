@@ -13,6 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 
 _EPS = 1e-12
+_PARALLEL_SIN2 = 1e-14  # below an angle of 1e-7 rad: the parallel error is under 0.1 um per metre
+_TINY = 1e-300
 
 
 @dataclass(frozen=True)
@@ -92,8 +94,11 @@ def closest_parameters(ops, p1, d1, p2, d2):
     c, b = _dot(d1, r), _dot(d1, d2)
     denom = a * e - b * b
     a_safe, e_safe = ops.maximum(a, _EPS), ops.maximum(e, _EPS)
-    # Parallel (denom ~ 0): any s works; take s = 0 as Ericson does.
-    s = ops.where(denom > _EPS, ops.clip01((b * f - c * e) / ops.maximum(denom, _EPS)), 0.0)
+    # Parallel (denom ~ 0): any s works; take s = 0 as Ericson does. "Parallel" is relative
+    # (denom = a e sin^2 of the angle): an absolute threshold took short, nearly parallel segments
+    # as parallel and overstated their distance by up to length x angle (1.25 um found by hypothesis).
+    par = ops.maximum(_PARALLEL_SIN2 * a * e, _TINY)
+    s = ops.where(denom > par, ops.clip01((b * f - c * e) / ops.maximum(denom, _TINY)), 0.0)
     t = (b * s + f) / e_safe
     s = ops.where(t < 0.0, ops.clip01(-c / a_safe), ops.where(t > 1.0, ops.clip01((b - c) / a_safe), s))
     t = ops.clip01(t)

@@ -43,7 +43,7 @@ class ObservationLayout:
     """Names and sizes of the observation's parts, in order."""
 
     fields: tuple[tuple[str, int], ...]
-    version: str = "hotstick.obs/1"
+    version: str = "hotstick.obs/2"
 
     @property
     def size(self) -> int:
@@ -63,6 +63,23 @@ class ObservationLayout:
     def from_dict(cls, d: dict[str, Any]) -> ObservationLayout:
         return cls(tuple((str(n), int(k)) for n, k in d["fields"]), str(d["version"]))
 
+    def mismatch(self, policy: ObservationLayout) -> str | None:
+        """Why this (the builder's) layout cannot feed a policy trained on `policy`, or None.
+
+        A layout whose fields are the leading fields of this one is fed those (`policy.size` first
+        entries): layouts only ever grow at the end, so a policy trained before a field was added
+        keeps running unchanged. Anything else (a field renamed, resized, reordered, or one this
+        builder does not have) is refused, naming the first difference."""
+        for i, (mine, theirs) in enumerate(zip(self.fields, policy.fields)):
+            if mine != theirs:
+                return f"observation field {i}: policy {theirs[0]}[{theirs[1]}], controller {mine[0]}[{mine[1]}]"
+        if len(policy.fields) > len(self.fields):
+            extra = ", ".join(f"{n}[{k}]" for n, k in policy.fields[len(self.fields) :])
+            return f"observation fields: the policy also wants {extra}, which this controller does not build"
+        if len(policy.fields) == len(self.fields) and policy.version != self.version:
+            return f"observation layout version: policy {policy.version!r}, controller {self.version!r}"
+        return None
+
 
 LAYOUT = ObservationLayout(
     (
@@ -75,10 +92,14 @@ LAYOUT = ObservationLayout(
         ("obstacle_distance_m", N_CAPS),
         ("obstacle_vec_m", N_CAPS * 3),
         ("last_command_rad_s", N_JOINTS),
+        # Added in obs/2: with jerk-limited commands the setpoint's acceleration is part of the state
+        # (a joint at the same speed may be speeding up or braking); obs/1 policies get the fields above.
+        ("setpoint_accel_rad_s2", N_JOINTS),
     )
 )
 SLICES = LAYOUT.slices()
 _N_GEO = SLICES["last_command_rad_s"].start  # the part the compiled graph computes
+_CMD, _ACC = SLICES["last_command_rad_s"], SLICES["setpoint_accel_rad_s2"]
 
 
 @dataclass(frozen=True)
@@ -236,17 +257,20 @@ class ObservationBuilder:
         target_xyz: np.ndarray,
         target_conductor: int = -1,
         last_command_rad_s: np.ndarray | None = None,
+        setpoint_accel_rad_s2: np.ndarray | None = None,
     ) -> tuple[np.ndarray, Clearances]:
         """The observation vector (float64, `LAYOUT`) and the clearances it was built from.
 
-        `last_command_rad_s` is the joint velocity most recently sent to the drives (zeros at rest):
-        with a command in flight, (q, dq) alone do not say where the arm is going."""
+        `last_command_rad_s` is the setpoint velocity most recently sent to the drives and
+        `setpoint_accel_rad_s2` that setpoint's acceleration (zeros at rest, and the acceleration zero
+        without jerk limiting): with a command in flight, (q, dq) alone do not say where the arm is going."""
         if getattr(self._fn, "owner", None) != (self, target_conductor):
             self._bind(target_conductor)
         geo, margin, o_dist, tip, ground = self._fn.call_free(_FREE, q, dq, target_xyz)
         obs = np.empty(LAYOUT.size)
         obs[:_N_GEO] = geo
-        obs[_N_GEO:] = 0.0 if last_command_rad_s is None else last_command_rad_s
+        obs[_CMD] = 0.0 if last_command_rad_s is None else last_command_rad_s
+        obs[_ACC] = 0.0 if setpoint_accel_rad_s2 is None else setpoint_accel_rad_s2
         if self._nc == 0:
             margin[:] = np.inf
         return obs, Clearances(margin, o_dist, tip, ground)

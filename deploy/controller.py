@@ -166,7 +166,7 @@ class Controller:
         self.state = ControllerState.RUNNING
         fb_prev = self.master.snapshot()
         v_nom = np.zeros(N_JOINTS)
-        last_cmd = np.zeros(N_JOINTS)
+        last_cmd = last_acc = np.zeros(N_JOINTS)
         setpoint_q = q0.copy()
         rejected0, lost0 = fb_prev.rejected, fb_prev.lost
         n_cycles = round(duration_s / self.cycle_s)
@@ -205,7 +205,7 @@ class Controller:
             rejected0, lost0 = fb.rejected, fb.lost
             q = fb.q_rad if np.all(np.isfinite(fb.q_rad)) else setpoint_q
             dq = fb.dq_rad_s if np.all(np.isfinite(fb.dq_rad_s)) else np.zeros(N_JOINTS)
-            obs, clear = self.builder.build(q, dq, self.episode.target_xyz, self.tc, last_cmd)
+            obs, clear = self.builder.build(q, dq, self.episode.target_xyz, self.tc, last_cmd, last_acc)
             tp = time.perf_counter()
             if self.state == ControllerState.RUNNING and self.cycle % self.policy_every == 0:
                 res = self.policy.infer(obs.astype(np.float32))
@@ -226,7 +226,7 @@ class Controller:
                 self.state = ControllerState.STOPPING
                 self.stops.append(Stop(self.cycle, r.cause))
             setpoint_q = r.setpoint.q_rad
-            last_cmd = r.setpoint.dq_rad_s
+            last_cmd, last_acc = r.setpoint.dq_rad_s, r.setpoint.ddq_rad_s2
             compute_us = (time.perf_counter() - t0) * 1e6
             if self.mode == "lockstep":
                 # Lockstep has no wall-clock deadline: the cycle's own work is measured.

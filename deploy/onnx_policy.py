@@ -58,17 +58,6 @@ def file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _layout_mismatch(expected: ObservationLayout, got: ObservationLayout) -> str | None:
-    if got.version != expected.version:
-        return f"observation layout version: policy {got.version!r}, controller {expected.version!r}"
-    for i, (e, g) in enumerate(zip(expected.fields, got.fields)):
-        if e != g:
-            return f"observation field {i}: policy {g[0]}[{g[1]}], controller {e[0]}[{e[1]}]"
-    if len(expected.fields) != len(got.fields):
-        return f"observation fields: policy has {len(got.fields)}, controller {len(expected.fields)}"
-    return None
-
-
 class OnnxPolicy:
     """A checked policy artifact, one observation per call."""
 
@@ -112,7 +101,7 @@ class OnnxPolicy:
             self.policy_rate_hz = float(meta["hotstick.policy_rate_hz"])
         except (ValueError, KeyError, TypeError) as exc:
             raise PolicyLoadError(f"{path}: metadata not readable ({exc})") from None
-        why = _layout_mismatch(layout, got_layout)
+        why = layout.mismatch(got_layout)
         if why:
             raise PolicyLoadError(f"{path}: {why}")
         if action.get("units") != "rad/s" or action.get("size") != N_JOINTS:
@@ -121,9 +110,18 @@ class OnnxPolicy:
             raise PolicyLoadError(
                 f"{path}: policy_rate_hz: policy {self.policy_rate_hz:g}, controller {policy_rate_hz:g}"
             )
+        ins = self.session.get_inputs()
+        if len(ins[0].shape) != 2 or ins[0].shape[1] != got_layout.size or ins[0].type != "tensor(float)":
+            raise PolicyLoadError(
+                f"{path}: input obs: policy {ins[0].type} {ins[0].shape}, its metadata's layout "
+                f"float32 [batch, {got_layout.size}]"
+            )
         self.layout = layout
+        self.policy_layout = got_layout
+        """The layout the policy was trained on: `layout` itself or its leading fields."""
         # Allocated once, bound once: each call copies the observation in and reads the action out.
-        self._obs = np.zeros((1, layout.size), np.float32)
+        self._obs = np.zeros((1, got_layout.size), np.float32)
+        self._sizes = (layout.size, got_layout.size)
         self._act = np.zeros((1, N_JOINTS), np.float32)
         self._zero = np.zeros(N_JOINTS, np.float32)
         self._binding = self.session.io_binding()
@@ -137,20 +135,19 @@ class OnnxPolicy:
             raise PolicyLoadError(f"{path}: inputs: policy {[i.name for i in ins]}, controller ['obs']")
         if [o.name for o in outs] != ["action"]:
             raise PolicyLoadError(f"{path}: outputs: policy {[o.name for o in outs]}, controller ['action']")
-        shape_in, shape_out = ins[0].shape, outs[0].shape
-        if len(shape_in) != 2 or shape_in[1] != LAYOUT.size or ins[0].type != "tensor(float)":
-            raise PolicyLoadError(
-                f"{path}: input obs: policy {ins[0].type} {shape_in}, controller float32 [batch, {LAYOUT.size}]"
-            )
+        shape_out = outs[0].shape
         if len(shape_out) != 2 or shape_out[1] != N_JOINTS or outs[0].type != "tensor(float)":
             raise PolicyLoadError(
                 f"{path}: output action: policy {outs[0].type} {shape_out}, controller float32 [batch, 6]"
             )
 
     def infer(self, obs: np.ndarray) -> PolicyResult:
-        """One observation (layout.size,) -> joint velocities in rad/s, with a status. Never raises."""
+        """One observation (`layout.size,`, or the policy's own size) -> joint velocities in rad/s, with a
+        status. A policy trained on leading fields of the layout gets those. Never raises."""
         try:
-            self._obs[0] = obs
+            if len(obs) not in self._sizes:
+                return PolicyResult(PolicyStatus.NONFINITE_INPUT, self._zero)
+            self._obs[0] = obs[: self._obs.shape[1]]
         except (ValueError, TypeError):
             return PolicyResult(PolicyStatus.NONFINITE_INPUT, self._zero)
         if not np.isfinite(self._obs).all():

@@ -209,6 +209,7 @@ class LiveLineReach(base.Task):
         self._target_conductor = self.surveyed.conductor_index(episode.target_conductor)
         self._queue = collections.deque([np.zeros(N_JOINTS)] * cfg.action_delay_steps)
         self._last_command = np.zeros(N_JOINTS)
+        self._last_accel = np.zeros(N_JOINTS)
         if self.config.jerk_limited:
             if not isinstance(physics, CommandedPhysics):
                 raise TypeError("TaskConfig.jerk_limited needs the task's CommandedPhysics (sim.task.make_env)")
@@ -261,8 +262,16 @@ class LiveLineReach(base.Task):
     def after_step(self, physics: mujoco.Physics) -> None:
         if self.config.jerk_limited:
             physics.before_substep = None
-            self._last_command = self._smoother.state.dq_rad_s.copy()  # the setpoint velocity sent last
+            self.set_command_state(self._smoother.state.dq_rad_s, self._smoother.state.ddq_rad_s2)
         self._evaluate(physics)
+
+    def set_command_state(self, dq_rad_s: np.ndarray, ddq_rad_s2: np.ndarray) -> None:
+        """The setpoint velocity and acceleration sent last, for the next observation. The task sets
+        them itself in `env.step`; a tool that steps the physics through its own command path (the
+        safety layer in verify-safety and `eval --safety on`) sets them from its setpoints, as the
+        controller does."""
+        self._last_command = np.array(dq_rad_s, float)
+        self._last_accel = np.array(ddq_rad_s2, float)
 
     def _evaluate(self, physics: mujoco.Physics) -> None:
         """Outcome and reward from the true scene after a control step."""
@@ -332,6 +341,7 @@ class LiveLineReach(base.Task):
             self.episode.target_xyz,
             self._target_conductor,
             self._last_command,
+            self._last_accel,
         )
         return collections.OrderedDict(
             observation=obs.astype(np.float32),

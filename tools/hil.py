@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from core import cia402
 from core.io import atomic_write_bytes, atomic_write_text
 from core.scenario import Scenario
 from deploy.can_master import CanMaster, frame_bits_worst_case
@@ -182,7 +183,12 @@ def run_episode(
                     # The controller can send nothing more, so no SYNC advances the physics: wait out
                     # the drives' heartbeat consumer (wall clock), then let their clock run while
                     # they stop.
-                    time.sleep(arm.consumer_timeout_s + 0.05)
+                    time.sleep(arm.consumer_timeout_s)
+                    deadline = time.monotonic() + 2.0  # a loaded machine may run the watchdog late
+                    while time.monotonic() < deadline and any(
+                        d.state == cia402.State.OPERATION_ENABLED for d in arm.drives
+                    ):
+                        time.sleep(0.005)
                     arm.advance(1.0)
                 frames = master.sent_frames[n0:]
         stats = _arm_stats(arm)

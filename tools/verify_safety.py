@@ -242,13 +242,14 @@ def run_episode(
     last_contact = -(10**9)
     for i in range(steps):
         if i % substeps == 0:
-            obs = task.get_observation(physics)["observation"]
+            obs = task.get_observation(physics)["observation"]  # with the layer's last setpoint (below)
             v_nom = np.asarray(nominal(obs, i // substeps), float)
         r = layer.step(v_nom, physics.data.qpos[:N_JOINTS].copy(), physics.data.qvel[:N_JOINTS].copy())
         c.add_compute(r.compute_s * 1e6)
         c.interventions += int(r.intervened)
         c.backups += int(r.backup)
         sp = r.setpoint
+        task.set_command_state(sp.dq_rad_s, sp.ddq_rad_s2)  # what the controller's observation carries
         drive_to_setpoint(physics, sp)
         c.physics_steps += 1
         q, dq = physics.data.qpos[:N_JOINTS], physics.data.qvel[:N_JOINTS]

@@ -1,6 +1,6 @@
 import casadi as ca
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from core.geometry import (
@@ -25,6 +25,10 @@ segment = st.lists(coord, min_size=6, max_size=6).map(lambda v: np.array(v).resh
 
 @settings(max_examples=300, deadline=None)
 @given(segment, segment)
+@example(  # short and nearly parallel: an absolute parallel threshold overstated this by 1.25 um
+    a=np.array([0.0, 0.0, -1.8125, 0.0, 0.0, -1.75]).reshape(2, 3),
+    b=np.array([0.0, 1e-05, -2.0, 0.0, 0.0, -1.5]).reshape(2, 3),
+)
 def test_segment_distance_matches_brute_force(a, b):
     d = segment_pair_distances(a[None], np.zeros(1), b[None], np.zeros(1)).distance_m[0, 0]
     ref = brute_force(a, b)

@@ -28,7 +28,7 @@ def _reference(kin, scene, q, target_conductor):
 
 
 def test_layout_is_data_and_round_trips():
-    assert LAYOUT.size == sum(n for _, n in LAYOUT.fields) == 84
+    assert LAYOUT.size == sum(n for _, n in LAYOUT.fields) == 90
     again = ObservationLayout.from_dict(LAYOUT.to_dict())
     assert again == LAYOUT
 

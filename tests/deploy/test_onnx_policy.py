@@ -7,7 +7,7 @@ import onnx
 import pytest
 import torch
 
-from core.observation import LAYOUT
+from core.observation import LAYOUT, ObservationLayout
 from deploy.onnx_policy import OnnxPolicy, PolicyLoadError, PolicyStatus, file_sha256
 from learn.export import export_policy, policy_metadata
 from learn.networks import Actor
@@ -122,15 +122,11 @@ def test_truncated_foreign_and_pinned_files(artifact, tmp_path):
         OnnxPolicy(artifact[0], pinned_sha256="0" * 64)
 
 
-def test_wrong_input_shape_is_refused(tmp_path):
-    class Small(torch.nn.Module):
-        def forward(self, obs):
-            return obs[:, :6]
-
-    path = tmp_path / "small.onnx"
+def _bare_onnx(module: torch.nn.Module, n_in: int, path, layout: dict | None = None) -> None:
+    """`module` exported as ONNX with the artifact's metadata, saying `layout` (default: this build's)."""
     torch.onnx.export(
-        Small(),
-        (torch.zeros(1, 10),),
+        module,
+        (torch.zeros(1, n_in),),
         path,
         input_names=["obs"],
         output_names=["action"],
@@ -138,8 +134,56 @@ def test_wrong_input_shape_is_refused(tmp_path):
         opset_version=17,
         dynamo=False,
     )
+    model = onnx.load(path)
+    meta = {**policy_metadata({}, "ddpg", "paper", 0, {}), "hotstick.weights_sha256": "0" * 64}
+    if layout is not None:
+        meta["hotstick.observation_layout"] = json.dumps(layout)
+    for k, v in meta.items():
+        model.metadata_props.add(key=k, value=v)
+    onnx.save(model, path)
+
+
+def test_wrong_input_shape_is_refused(tmp_path):
+    class Small(torch.nn.Module):
+        def forward(self, obs):
+            return obs[:, :6]
+
+    _bare_onnx(Small(), 10, tmp_path / "small.onnx")
     with pytest.raises(PolicyLoadError, match="input obs"):
-        OnnxPolicy(path)
+        OnnxPolicy(tmp_path / "small.onnx")
+
+
+def test_a_policy_trained_on_the_leading_fields_gets_those(tmp_path):
+    """Layouts grow only at the end: an obs/1 artifact (no setpoint acceleration, 84 inputs) loads
+    and is fed the first 84 entries of the current observation."""
+    old = ObservationLayout(LAYOUT.fields[:-1], "hotstick.obs/1")
+    torch.manual_seed(2)
+    actor = Actor(old.size, (32, 32))
+    _bare_onnx(actor, old.size, tmp_path / "old.onnx", old.to_dict())
+    policy = OnnxPolicy(tmp_path / "old.onnx")
+    assert policy.policy_layout == old and old.size == 84
+    obs = np.random.default_rng(3).normal(size=LAYOUT.size).astype(np.float32) * 0.3
+    full = policy.infer(obs)
+    assert full.status == PolicyStatus.OK
+    full = full.action_rad_s.copy()
+    with torch.no_grad():
+        np.testing.assert_allclose(full, actor(torch.as_tensor(obs[None, : old.size]))[0].numpy(), atol=1e-5)
+    np.testing.assert_array_equal(policy.infer(obs[: old.size]).action_rad_s, full)  # its own size works too
+    obs[old.size :] = 5.0  # the fields it was not trained on do not reach it
+    np.testing.assert_array_equal(policy.infer(obs).action_rad_s, full)
+    assert policy.infer(obs[: old.size - 1]).status == PolicyStatus.NONFINITE_INPUT
+
+
+def test_a_policy_wanting_a_field_the_controller_does_not_build_is_refused(artifact, tmp_path):
+    fields = [*LAYOUT.to_dict()["fields"], ["wind_m_s", 3]]
+    edit = _set_meta("hotstick.observation_layout", json.dumps({**LAYOUT.to_dict(), "fields": fields}))
+    with pytest.raises(PolicyLoadError, match="wind_m_s"):
+        OnnxPolicy(_variant(artifact, tmp_path, edit))
+    same_fields_other_version = _set_meta(
+        "hotstick.observation_layout", json.dumps({**LAYOUT.to_dict(), "version": "x"})
+    )
+    with pytest.raises(PolicyLoadError, match="version"):
+        OnnxPolicy(_variant(artifact, tmp_path, same_fields_other_version))
 
 
 def test_the_controller_path_never_imports_torch():

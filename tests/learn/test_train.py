@@ -177,7 +177,7 @@ def test_checkpoints_are_loaded_safely_and_checked(tmp_path):
 
     out = train(_cfg(tmp_path, total_steps=250))
     payload = torch.load(out / "policy.pt", weights_only=True)
-    payload["observation_layout"] = payload["observation_layout"].replace('"size": 84', '"size": 83')
+    payload["observation_layout"] = payload["observation_layout"].replace('"size": 90', '"size": 89')
     torch.save(payload, tmp_path / "other.pt")
     with pytest.raises(CheckpointError, match="observation layout"):
         load_checkpoint(tmp_path / "other.pt")

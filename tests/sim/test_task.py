@@ -159,6 +159,15 @@ def test_observation_carries_the_command_sent_to_the_drives():
         # The smoothed setpoint velocity the drives run, not the policy's full-speed request.
         np.testing.assert_allclose(sent, env.task._smoother.state.dq_rad_s, atol=1e-6)
         assert np.all(sent < 0.5 * DQ_MAX_RAD_S)
+        # ... and its acceleration: at the same speed a joint may be speeding up or braking.
+        accel = ts.observation["observation"][SLICES["setpoint_accel_rad_s2"]]
+        np.testing.assert_allclose(accel, env.task._smoother.state.ddq_rad_s2, atol=1e-5)
+        assert np.all(accel > 0.1)  # still speeding up toward the full-speed request
+    for _ in range(3):  # reversed: within 0.15 s of the jerk limit every joint is braking
+        ts = env.step(-np.ones(6))
+    assert np.all(ts.observation["observation"][SLICES["setpoint_accel_rad_s2"]] < 0.0)
+    ts = env.reset()
+    assert not ts.observation["observation"][SLICES["setpoint_accel_rad_s2"]].any()  # at rest: zero
 
 
 def test_commands_reach_the_joints_jerk_limited():

@@ -68,3 +68,31 @@ def test_chunks_computed_by_other_code_are_refused(tmp_path, capsys, monkeypatch
     monkeypatch.setattr(vs, "code_fingerprint", lambda: "0" * 64)  # as if the layer had been edited since
     assert main(args) == 2
     assert "code_sha256" in capsys.readouterr().err
+
+
+def test_the_policy_behind_the_layer_sees_the_setpoints_the_layer_sent():
+    # As in the controller: the observation's command fields are the layer's last setpoint, not the
+    # zeros of a task whose own step (which would set them) is never called.
+    import numpy as np
+
+    from core.observation import SLICES
+    from core.robot import DQ_MAX_RAD_S
+    from safety.layer import SafetyConfig
+    from sim.episodes import FixedEpisode, default_scenario
+    from sim.task import TaskConfig, make_env
+    from tools.verify_safety import LayerPerScene, run_episode
+
+    env = make_env(FixedEpisode(default_scenario("paper"), 0), TaskConfig(), seed=0)
+    seen = []
+
+    def policy(obs, k):
+        seen.append(obs.copy())
+        return 0.3 * DQ_MAX_RAD_S * np.array([1, -1, 1, -1, 1, -1])
+
+    run_episode(env, LayerPerScene(SafetyConfig()), "trained", np.random.default_rng(0), 0.3, policy)
+    assert len(seen) == 6
+    cmd = np.array([o[SLICES["last_command_rad_s"]] for o in seen])
+    acc = np.array([o[SLICES["setpoint_accel_rad_s2"]] for o in seen])
+    assert not cmd[0].any() and not acc[0].any()  # at rest before the first command
+    assert np.all(np.sign(cmd[2]) == [1, -1, 1, -1, 1, -1])  # then moving the way it was told
+    assert np.abs(acc[1]).max() > 0.5
