@@ -205,6 +205,15 @@ class Controller:
             rejected0, lost0 = fb.rejected, fb.lost
             q = fb.q_rad if np.all(np.isfinite(fb.q_rad)) else setpoint_q
             dq = fb.dq_rad_s if np.all(np.isfinite(fb.dq_rad_s)) else np.zeros(N_JOINTS)
+            if self.mode == "realtime":
+                # Latency compensation: the drives sampled this feedback up to a cycle (their clock
+                # is not ours) before now; the arm has moved on by dq x age since. Without it, the
+                # age reads as lag behind the setpoint and the tracking check brakes a healthy arm.
+                # Bounded by the stale-feedback limit above; lockstep feedback is fresh by design.
+                age = np.clip(
+                    np.nan_to_num(time.monotonic() - fb.stamp_s), 0.0, self.stale_feedback_cycles * self.cycle_s
+                )
+                q = q + dq * age
             obs, clear = self.builder.build(q, dq, self.episode.target_xyz, self.tc, last_cmd, last_acc)
             tp = time.perf_counter()
             if self.state == ControllerState.RUNNING and self.cycle % self.policy_every == 0:

@@ -324,6 +324,10 @@ class Hil:
     """Realtime: the simulated arm in its own process, on python-can's udp_multicast bus over loopback
     (one interpreter each, as on a real bus); off: both in this process on the virtual bus. auto: on
     in realtime without a fault plan (fault plans reach into the arm), off otherwise."""
+    rt_priority: int = 50
+    """Realtime: SCHED_FIFO priority (1-99) of the controller and the simulated arm, as a controller
+    on a real-time kernel runs; 0 leaves the scheduler alone. Without the permission the run goes on
+    under the normal scheduler and report.json says so (`scheduling`)."""
 
     def run(self) -> int:
         from deploy.onnx_policy import PolicyLoadError
@@ -359,6 +363,7 @@ class Hil:
                     self.arm_process == "on"
                     or (self.arm_process == "auto" and self.mode == "realtime" and plan is None)
                 ),
+                rt_priority=self.rt_priority if self.mode == "realtime" else 0,
             )
         except (PolicyLoadError, FaultPlanError, FileNotFoundError, ValueError, RuntimeError) as exc:
             return _err(str(exc))

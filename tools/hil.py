@@ -31,6 +31,7 @@ from core.scenario import Scenario
 from deploy.can_master import CanMaster, frame_bits_worst_case
 from deploy.controller import Controller, ControllerState
 from deploy.onnx_policy import OnnxPolicy
+from deploy.scheduling import realtime_priority
 from sim.can_arm import SimulatedArm
 
 
@@ -76,7 +77,7 @@ def _arm_stats(arm: SimulatedArm) -> dict:
     }
 
 
-def _arm_process(conn, scenario: dict, k: int, port: int, cycle_s: float) -> None:
+def _arm_process(conn, scenario: dict, k: int, port: int, cycle_s: float, rt_priority: int) -> None:
     """The simulated arm in its own interpreter, on the udp_multicast bus, until told to stop; then its
     counts back through the pipe. A controller and its drives are separate machines: in one process the
     drives' physics and the controller share one interpreter lock and take turns, on a 2-core machine
@@ -84,28 +85,30 @@ def _arm_process(conn, scenario: dict, k: int, port: int, cycle_s: float) -> Non
     from core.scenario import parse_scenario
 
     try:
-        sc = parse_scenario(scenario)
-        ep = sc.episodes[k]
-        arm = SimulatedArm(
-            sc,
-            ep.q0_rad,
-            interface="udp_multicast",
-            channel=UDP_GROUP,
-            cycle_s=cycle_s,
-            mode="realtime",
-            bus_options={"port": port},
-        )
-        with arm:
-            arm.set_target_conductor(ep.target_conductor)
-            conn.send("ready")
-            conn.recv()  # the controller's run is over
-        conn.send(_arm_stats(arm))
+        # The arm's threads (its clock, the bus's notifier) start inside and inherit the priority.
+        with realtime_priority(rt_priority) as obtained:
+            sc = parse_scenario(scenario)
+            ep = sc.episodes[k]
+            arm = SimulatedArm(
+                sc,
+                ep.q0_rad,
+                interface="udp_multicast",
+                channel=UDP_GROUP,
+                cycle_s=cycle_s,
+                mode="realtime",
+                bus_options={"port": port},
+            )
+            with arm:
+                arm.set_target_conductor(ep.target_conductor)
+                conn.send("ready")
+                conn.recv()  # the controller's run is over
+        conn.send({**_arm_stats(arm), "arm_scheduling": obtained})
     except Exception as exc:  # report, do not hang the parent
         conn.send({"error": f"{type(exc).__name__}: {exc}"})
 
 
 @contextlib.contextmanager
-def _arm_elsewhere(scenario: Scenario, k: int, cycle_s: float):
+def _arm_elsewhere(scenario: Scenario, k: int, cycle_s: float, rt_priority: int):
     """Start the arm's process; yield (bus arguments for the controller, a function returning the
     arm's counts once the run is over)."""
     import multiprocessing
@@ -113,7 +116,8 @@ def _arm_elsewhere(scenario: Scenario, k: int, cycle_s: float):
     ctx = multiprocessing.get_context("spawn")
     ours, theirs = ctx.Pipe()
     port = _free_udp_port()
-    proc = ctx.Process(target=_arm_process, args=(theirs, scenario.to_dict(), k, port, cycle_s), daemon=True)
+    args = (theirs, scenario.to_dict(), k, port, cycle_s, rt_priority)
+    proc = ctx.Process(target=_arm_process, args=args, daemon=True)
     proc.start()
     try:
         msg = ours.recv() if ours.poll(120) else "no answer in 120 s"
@@ -144,6 +148,7 @@ def run_episode(
     plan: list | None = None,
     mode: str = "lockstep",
     arm_process: bool = False,
+    rt_priority: int = 0,
 ) -> dict:
     """One episode. With `arm_process` (realtime only) the simulated arm runs in its own process and
     the two meet on python-can's udp_multicast bus over loopback; fault plans need the arm here."""
@@ -154,7 +159,10 @@ def run_episode(
             raise ValueError("the arm runs in its own process only in realtime mode (lockstep needs no wall clock)")
         if plan:
             raise ValueError("fault plans reach into the simulated arm: run them with the arm in this process")
-        with _arm_elsewhere(scenario, k, cycle_s) as (bus, finish):
+        with (
+            _arm_elsewhere(scenario, k, cycle_s, rt_priority) as (bus, finish),
+            realtime_priority(rt_priority) as scheduling,
+        ):
             with CanMaster(log_path=out / f"bus-{k}.log", log_tap=True, **bus) as master:
                 ctl = Controller(scenario, ep, policy, master, cycle_s=cycle_s, mode=mode)
                 n0, t_run = len(master.sent_frames), time.perf_counter()
@@ -166,7 +174,10 @@ def run_episode(
         injector = None
     else:
         channel = f"hil-{uuid.uuid4().hex[:8]}"  # one private virtual bus per run
-        with SimulatedArm(scenario, ep.q0_rad, channel=channel, cycle_s=cycle_s, mode=mode) as arm:
+        with (
+            realtime_priority(rt_priority if mode == "realtime" else 0) as scheduling,
+            SimulatedArm(scenario, ep.q0_rad, channel=channel, cycle_s=cycle_s, mode=mode) as arm,
+        ):
             arm.set_target_conductor(ep.target_conductor)
             with CanMaster(channel=channel, log_path=out / f"bus-{k}.log") as master:
                 ctl = Controller(scenario, ep, policy, master, cycle_s=cycle_s, mode=mode)
@@ -225,6 +236,7 @@ def run_episode(
         "done": ctl.state in (ControllerState.DONE, ControllerState.FAULT),
         "faults_injected": [] if injector is None else [f.kind for f, _ in injector.injected],
         "arm_process": arm_process,
+        "scheduling": {"controller": scheduling, "arm": stats.pop("arm_scheduling", scheduling)},
     }
 
 
@@ -299,11 +311,14 @@ def hil(
     mode: str = "lockstep",
     progress=None,
     arm_process: bool = False,
+    rt_priority: int = 0,
 ) -> dict:
+    """Episodes through the harness; report.json, report.md, plots. `rt_priority` (realtime only):
+    SCHED_FIFO priority of the controller and the simulated arm, 0 to leave the scheduler alone."""
     out.mkdir(parents=True, exist_ok=True)
     runs = []
     for i, k in enumerate(episodes):
-        runs.append(run_episode(scenario, k, policy, out, duration_s, cycle_s, plan, mode, arm_process))
+        runs.append(run_episode(scenario, k, policy, out, duration_s, cycle_s, plan, mode, arm_process, rt_priority))
         if progress is not None:
             progress(i + 1, len(episodes), runs[-1])
     compute = np.concatenate([np.array(r["compute_us"]) for r in runs])
@@ -314,6 +329,7 @@ def hil(
         "policy": str(policy),
         "mode": mode,
         "arm_process": arm_process,
+        "scheduling": runs[0]["scheduling"],
         "cycle_s": cycle_s,
         "episodes": len(runs),
         "success_rate": sum(r["success"] for r in runs) / len(runs),

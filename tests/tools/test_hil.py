@@ -87,6 +87,9 @@ def test_realtime_mode_runs_on_the_wall_clock(tmp_path, small_policy, arm_proces
     assert np.all(np.diff(tel["wall_s"]) > 0)  # one cycle start per period, in order
     assert set(r["period_jitter_us"]) == {"p50", "p99", "max"}
     assert r["deadline_misses"] == r["per_episode"][0]["overruns"]
+    # Both sides asked for SCHED_FIFO (the default --rt-priority); what they got is on record.
+    assert set(r["scheduling"]) == {"controller", "arm"}
+    assert all(v.startswith(("SCHED_FIFO 50", "SCHED_OTHER (")) for v in r["scheduling"].values())
 
 
 def test_realtime_runs_with_short_gil_slices_and_restores_them():
