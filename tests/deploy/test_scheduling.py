@@ -21,15 +21,13 @@ def test_priority_zero_leaves_the_scheduler_alone_and_out_of_range_is_refused():
     before = os.sched_getscheduler(0)
     with realtime_priority(0) as got:
         assert got == "SCHED_OTHER (not requested)" and os.sched_getscheduler(0) == before
-    with pytest.raises(ValueError, match="1-99"):
-        with realtime_priority(120):
-            pass
+    with pytest.raises(ValueError, match="1-99"), realtime_priority(120):
+        pass
     assert os.sched_getscheduler(0) == before
 
 
 def test_the_block_is_restored_when_it_raises():
     before = os.sched_getscheduler(0)
-    with pytest.raises(RuntimeError):
-        with realtime_priority(10):
-            raise RuntimeError("the loop failed")
+    with pytest.raises(RuntimeError), realtime_priority(10):
+        raise RuntimeError("the loop failed")
     assert os.sched_getscheduler(0) == before
