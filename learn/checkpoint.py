@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from core.io import atomic_write_bytes
-from core.observation import LAYOUT
+from core.observation import LAYOUT, ObservationLayout
 from core.robot import ROBOT_ID
 
 FORMAT = "hotstick.checkpoint/1"
@@ -103,8 +103,10 @@ def save_checkpoint(
     atomic_write_bytes(Path(path), buf.getvalue())
 
 
-def load_checkpoint(path: Path) -> dict[str, Any]:
-    """Read and check a checkpoint; the replay comes back as numpy arrays, config as a dict."""
+def load_checkpoint(path: Path, *, older_layout_ok: bool = False) -> dict[str, Any]:
+    """Read and check a checkpoint; the replay comes back as numpy arrays, config as a dict, the
+    observation layout as `payload["layout"]`. Training on needs this build's layout exactly;
+    evaluating (`older_layout_ok`) also takes a layout whose fields lead this build's (it is fed those)."""
     path = Path(path)
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
@@ -118,10 +120,14 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
         )
     layout = json.loads(payload["observation_layout"])
     if layout != LAYOUT.to_dict():
-        raise CheckpointError(
-            f"{path}: observation layout {layout['version']} of size {layout['size']} does not match this "
-            f"build's {LAYOUT.version} of size {LAYOUT.size}"
-        )
+        older = ObservationLayout.from_dict(layout)
+        if not older_layout_ok or LAYOUT.mismatch(older) is not None:
+            raise CheckpointError(
+                f"{path}: observation layout {layout['version']} of size {layout['size']} does not match this "
+                f"build's {LAYOUT.version} of size {LAYOUT.size}"
+                + ("" if older_layout_ok else " (only evaluation takes an older layout)")
+            )
+    payload["layout"] = ObservationLayout.from_dict(layout)
     if payload["robot_id"] != ROBOT_ID:
         raise CheckpointError(f"{path}: robot {payload['robot_id']!r}, this build is {ROBOT_ID!r}")
     payload["config"] = json.loads(payload["config"])

@@ -55,8 +55,8 @@ def code_version() -> str:
         return "unknown"
 
 
-def make_agent(cfg: TrainConfig):
-    n = LAYOUT.size
+def make_agent(cfg: TrainConfig, obs_size: int = LAYOUT.size):
+    n = obs_size
     if cfg.algo == "dqn":
         return DQNAgent(n, cfg.hidden, cfg.critic_lr, cfg.gamma, cfg.tau, cfg.dqn_epsilon)
     return DDPGAgent(
@@ -78,11 +78,12 @@ def uses_demos(cfg: TrainConfig) -> bool:
     return cfg.algo != "dqn" and cfg.demo_steps > 0 and cfg.demo_bc_weight > 0
 
 
-def load_agent(checkpoint: Path):
-    """The agent of a checkpoint with its weights (and the config it was trained with)."""
-    ck = load_checkpoint(checkpoint)
+def load_agent(checkpoint: Path, older_layout_ok: bool = False):
+    """The agent of a checkpoint with its weights (and the config it was trained with). With
+    `older_layout_ok`, an agent of an older observation layout (its `obs_size` floats lead this one's)."""
+    ck = load_checkpoint(checkpoint, older_layout_ok=older_layout_ok)
     cfg = from_jsonable(ck["config"])
-    agent = make_agent(cfg)
+    agent = make_agent(cfg, ck["layout"].size)
     for k, m in agent.modules().items():
         if k in ck["modules"]:
             m.load_state_dict(ck["modules"][k])

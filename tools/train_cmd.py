@@ -90,9 +90,10 @@ def load_policy(path: Path):
 
     from learn.train import load_agent
 
-    agent, cfg, _ = load_agent(path)
+    agent, cfg, ck = load_agent(path, older_layout_ok=True)
     rng = np.random.default_rng(0)
-    return (lambda obs: agent.act(obs, rng, explore=False)), cfg
+    n = ck["layout"].size  # a policy of an older layout gets the fields it was trained on
+    return (lambda obs: agent.act(obs[:n], rng, explore=False)), cfg
 
 
 def _onnx_policy(path: Path):

@@ -221,3 +221,37 @@ def test_eval_command_writes_the_paper_keys(tmp_path, capsys):
     assert abs(r["success_rate"] + r["collision_rate"] + r["incomplete_rate"] - 1) < 1e-9
     assert np.isfinite(r["mean_return"])
     assert "| all |" in capsys.readouterr().out
+
+
+def test_a_checkpoint_of_an_older_layout_is_evaluated_on_its_fields_and_not_trained_on(tmp_path):
+    # An obs/1 checkpoint (84 floats: everything but the setpoint acceleration), made from a real one
+    # by keeping the first 84 inputs of every observation-sized tensor.
+    import json
+
+    from core.observation import LAYOUT, ObservationLayout
+    from learn.train import load_agent
+    from tools.train_cmd import load_policy
+
+    out = train(_cfg(tmp_path, total_steps=250))
+    payload = torch.load(out / "policy.pt", weights_only=True)
+    old = ObservationLayout(LAYOUT.fields[:-1], "hotstick.obs/1")
+    n, full = old.size, LAYOUT.size
+    for sd in payload["modules"].values():
+        for k, v in sd.items():
+            if k.endswith(("norm.mean", "norm.var")) and v.shape == (full,):
+                sd[k] = v[:n].clone()
+            elif k.endswith("net.0.weight") and v.shape[1] in (full, full + 6):
+                sd[k] = torch.cat([v[:, :n], v[:, full:]], dim=1).clone()  # a critic's action inputs stay
+    payload["observation_layout"] = json.dumps(old.to_dict())
+    torch.save(payload, tmp_path / "old.pt")
+
+    with pytest.raises(CheckpointError, match="only evaluation"):
+        load_checkpoint(tmp_path / "old.pt")  # training on needs this build's layout
+    agent, _, ck = load_agent(tmp_path / "old.pt", older_layout_ok=True)
+    assert ck["layout"] == old and agent.actor.norm.mean.shape == (n,)
+    act, _ = load_policy(tmp_path / "old.pt")
+    obs = np.random.default_rng(0).normal(size=full).astype(np.float32)
+    a = act(obs)
+    obs[n:] = 9.0  # the acceleration it never saw does not reach it
+    np.testing.assert_array_equal(act(obs), a)
+    assert a.shape == (6,) and np.all(np.abs(a) <= 1.0)
