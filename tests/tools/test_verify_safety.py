@@ -25,6 +25,13 @@ def test_adversarial_episodes_through_the_layer_break_nothing(tmp_path, capsys):
     assert r["failure_rate_upper_95"] == 3 / 200
     assert all(v["episodes"] == 40 for v in r["per_policy"].values())
     assert len(list((tmp_path / "report.json.parts").glob("chunk-*.json"))) == 8
+    # The figures of the run, from its chunks.
+    from tools.verify_figures import main as figures
+
+    assert figures([str(tmp_path / "report.json.parts"), "--out", str(tmp_path / "fig")]) == 0
+    for name in ("clearance", "compute"):
+        assert (tmp_path / f"fig-{name}.png").stat().st_size > 5000
+    assert "200 episodes in 8 chunks" in capsys.readouterr().out
 
 
 def _counts(r: dict) -> dict:
