@@ -16,7 +16,10 @@ timed on the same cycles in one process:
 Reported: median, p99 and max in microseconds, OSQP iterations, how often the filter fell back, and
 the whole layer against the policy.
 
-    python tools/bench_safety.py [--episodes 6] [--seconds 2]
+    python tools/bench_safety.py [--episodes 6] [--seconds 2] [--rt-priority 50]
+
+The replay runs SCHED_FIFO where permitted (`deploy.scheduling`), as the controller's loop does: on a
+shared machine the normal scheduler's preemptions otherwise dominate p99 and max.
 """
 
 from __future__ import annotations
@@ -28,6 +31,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+
+def _idle() -> None:
+    """Between timed cycles, as in the loop: a SCHED_FIFO thread that never sleeps is throttled by
+    the kernel for 50 ms of every second (sched_rt_runtime_us), which would show up as the maximum."""
+    time.sleep(5e-5)
 
 
 def _stats(t: np.ndarray) -> str:
@@ -69,6 +78,27 @@ def _record(episodes: int, seconds: float):
 
 
 def main(argv: list[str] | None = None) -> int:
+    from deploy.scheduling import realtime_priority
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=6)
+    ap.add_argument("--seconds", type=float, default=2.0, help="simulated time recorded per episode")
+    ap.add_argument(
+        "--rt-priority",
+        type=int,
+        default=50,
+        help="SCHED_FIFO priority for the timed replay, as the controller runs (0: the normal scheduler, "
+        "whose preemptions by other work on a shared machine then show in p99 and max)",
+    )
+    args = ap.parse_args(argv)
+
+    runs = _record(args.episodes, args.seconds)  # untimed: the normal scheduler
+    with realtime_priority(args.rt_priority) as scheduling:
+        _replay(runs, scheduling)
+    return 0
+
+
+def _replay(runs, scheduling: str) -> None:
     import torch
 
     from core.observation import LAYOUT
@@ -77,12 +107,6 @@ def main(argv: list[str] | None = None) -> int:
     from learn.networks import Actor
     from safety.filter import FilterStatus
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--episodes", type=int, default=6)
-    ap.add_argument("--seconds", type=float, default=2.0, help="simulated time recorded per episode")
-    args = ap.parse_args(argv)
-
-    runs = _record(args.episodes, args.seconds)
     n_cycles = sum(len(c) for _, _, c in runs)
     cons, filt, smooth, mon, lay, iters, fallbacks = [], [], [], [], [], [], 0
     for layer, q0, cycles in runs:
@@ -96,6 +120,7 @@ def main(argv: list[str] | None = None) -> int:
             t2 = time.perf_counter()
             cons.append(t1 - t0)
             filt.append(t2 - t1)
+            _idle()
             iters.append(f.last_iterations)
             fallbacks += r.status == FilterStatus.FALLBACK
         # The whole layer, and its smoothing and monitor, on the recorded nominal sequence.
@@ -104,6 +129,7 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             layer.step(v_nom)
             lay.append(time.perf_counter() - t0)
+            _idle()
         layer.rearm(q0)
         for _, v_nom, _, _, _ in cycles:
             prev = layer.smoother.state
@@ -114,6 +140,7 @@ def main(argv: list[str] | None = None) -> int:
             t2 = time.perf_counter()
             smooth.append(t1 - t0)
             mon.append(t2 - t1)
+            _idle()
 
     torch.manual_seed(0)
     actor = Actor(LAYOUT.size, (256, 256))
@@ -127,10 +154,12 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             policy.infer(o)
             pol.append(time.perf_counter() - t0)
+            _idle()
 
     us = {k: np.array(v) * 1e6 for k, v in (("c", cons), ("f", filt), ("s", smooth), ("m", mon), ("l", lay))}
     pol_us = np.array(pol) * 1e6
     print(f"{n_cycles} cycles recorded from {len(runs)} liveline episodes (greedy and random nominal policies)")
+    print(f"timed under {scheduling}")
     print(f"{'stage':<13}{'median us':>9}{'p99 us':>9}{'max us':>9}")
     names = ("constraints", "filter (QP)", "smoothing", "monitor", "whole layer")
     for name, t in zip(names, us.values(), strict=True):
@@ -145,7 +174,6 @@ def main(argv: list[str] | None = None) -> int:
         f"whole layer / policy: median {np.median(us['l']) / np.median(pol_us):.1f}x, "
         f"p99 {np.percentile(us['l'], 99) / np.percentile(pol_us, 99):.1f}x"
     )
-    return 0
 
 
 if __name__ == "__main__":
