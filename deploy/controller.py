@@ -183,13 +183,20 @@ class Controller:
                 v_override = None
             # Feedback: every joint finite, no new rejections, no implausible jump.
             jump = np.abs(fb.q_rad - fb_prev.q_rad)
+            # A plausible jump is what full speed covers between the two samples: one cycle in
+            # lockstep; in realtime the samples' own spacing, which a late cycle stretches (up to
+            # the stale-feedback limit, past which the feedback is refused anyway).
+            dt = self.cycle_s
+            if self.mode == "realtime":
+                spacing = np.nan_to_num(fb.stamp_s - fb_prev.stamp_s)
+                dt = min(max(dt, float(spacing.max())), (self.stale_feedback_cycles + 1) * self.cycle_s)
             if not np.all(np.isfinite(fb.q_rad)) or not np.all(np.isfinite(fb.dq_rad_s)):
                 self._stop("non-finite feedback")
             elif fb.rejected > rejected0:
                 self._stop("rejected feedback frame (CRC, length, repeated or out-of-sequence counter)")
             elif fb.lost > lost0:
                 self._stop(f"lost feedback frames ({fb.lost - lost0}, alive counter gap)")
-            elif np.any(jump > 2.0 * DQ_MAX_RAD_S * self.cycle_s + 1e-3):
+            elif np.any(jump > 2.0 * DQ_MAX_RAD_S * dt + 1e-3):
                 self._stop("implausible feedback jump")
             elif any(cia402.state_of(int(w)) != cia402.State.OPERATION_ENABLED for w in fb.statusword):
                 self._stop("a drive left operation enabled")
