@@ -159,7 +159,7 @@ def eval_main(
             )
     s = summarize(recs)
     s.update({"policy": str(policy), "scenarios": scenarios, "seed": seed, "algo": algo, "safety": safety})
-    print(markdown_table(s, f"{algo} on {scenarios} (seed {seed}{', safety layer on' if safety else ''})"))
-    if json_out:
+    if json_out:  # before the table: a reader that closes stdout early (`| head`) must not lose it
         atomic_write_text(json_out, json.dumps(s, indent=1))
+    print(markdown_table(s, f"{algo} on {scenarios} (seed {seed}{', safety layer on' if safety else ''})"))
     return 0
