@@ -5,8 +5,9 @@ kinematics and capsule distances (the same expressions the observation uses), di
 symbolically and compiled once per scene shape. Each row i has a required minimum d_min_i:
 
 - conductive arm capsule to each energized conductor: MAD + position uncertainty + margin;
-- arm capsule and tool to each obstacle, the tool to every conductor but its target, the links past
-  the elbow to the ground: the contact margin;
+- arm capsule and tool to each obstacle, the links past the elbow to the ground: the contact margin;
+- the tool to every conductor but its target: the contact margin + position uncertainty (conductors
+  lie up to that far from where they were surveyed; obstacles are where the scene says);
 - the tool to its target conductor: touching allowed, pushing into it not (`target_touch_m`).
 """
 
@@ -115,7 +116,12 @@ class ClearanceRows:
         contact_margin_m: float,
         target_conductor: int = -1,
         target_touch_m: float = 0.0,
+        position_uncertainty_m: float = 0.0,
     ) -> None:
+        """`position_uncertainty_m` widens the tool's rows to the conductors it must not touch: the
+        true conductor may lie that much nearer than the surveyed one the rows see (verify-safety's
+        10,000-episode run found the tool stopped 30 mm from a surveyed non-target conductor, pressed
+        on the true one for 1.25 s). The arm's rows to energized conductors carry it in `clearance_m`."""
         self.kin, self.scene = kinematics, scene
         nc, h = scene.n_conductors, scene.n_conductors + len(scene.obstacle_names)
         key = (kinematics.robot.capsules, h)
@@ -138,7 +144,7 @@ class ClearanceRows:
                     if i < N_ARM:
                         d_min[r] = clearance_m
                     elif j != target_conductor:
-                        d_min[r] = contact_margin_m
+                        d_min[r] = contact_margin_m + position_uncertainty_m
                     elif kinematics.tool_params[0] > 0:
                         # The tool may touch its conductor but not push into it: a blocked tool with
                         # its setpoints running on makes the drives wrench the arm (seen in

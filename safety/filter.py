@@ -373,6 +373,7 @@ class SafetyFilter:
             clearance_m=self.clearance_required_m,
             contact_margin_m=cfg.contact_margin_m,
             target_conductor=target_conductor,
+            position_uncertainty_m=position_uncertainty_m,
         )
         self._act = np.flatnonzero(self.rows.active)
         h = scene.n_conductors + len(scene.obstacle_names)

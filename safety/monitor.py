@@ -56,6 +56,7 @@ def monitor_rows(
         contact_margin_m=tracking_error_m,
         target_conductor=target_conductor,
         target_touch_m=-tracking_error_m,
+        position_uncertainty_m=position_uncertainty_m,
     )
 
 

@@ -268,3 +268,29 @@ def test_a_monitor_refusal_follows_the_verified_stop_then_latches():
     assert lay.backups == cfg.monitor_backup_cycles - 1
     r = lay.step(dq)
     assert r.braking and not r.backup and r.cause.startswith("monitor: clearance")
+
+
+def test_the_tool_keeps_off_non_target_conductors_by_their_position_uncertainty_too():
+    # Conductors lie up to the scene's position uncertainty from where they were surveyed; the rows see
+    # the surveyed ones. The filter's and the monitor's tool rows to every conductor but the target
+    # add it (the 10,000-episode verification found the tool pressed on a true conductor that the
+    # monitor, at 30 mm from the surveyed one, had let its stop end on).
+    from core.observation import N_ARM
+    from safety.monitor import monitor_rows
+
+    u, cfg = 0.03, TEST_CFG
+    qp = SafetyFilter(KIN, SCENE, position_uncertainty_m=u, target_conductor=TC, config=cfg)
+    watched = monitor_rows(
+        KIN, SCENE, position_uncertainty_m=u, target_conductor=TC, tracking_error_m=cfg.tracking_error_m
+    )
+    h = SCENE.n_conductors + len(SCENE.obstacle_names)
+    tool = N_ARM * h  # the tool's rows start after the arm capsules'
+    for j in range(SCENE.n_conductors):
+        if j == TC:
+            continue
+        assert qp.rows.d_min[tool + j] == pytest.approx(cfg.contact_margin_m + u)
+        assert watched.d_min[tool + j] == pytest.approx(cfg.tracking_error_m + u)
+    # Obstacles are where the scene says: their rows keep the plain margins.
+    for j in range(SCENE.n_conductors, h):
+        assert qp.rows.d_min[tool + j] == pytest.approx(cfg.contact_margin_m)
+        assert watched.d_min[tool + j] == pytest.approx(cfg.tracking_error_m)
