@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 import time
 from collections import Counter
@@ -299,6 +300,18 @@ def _chunk_episodes(total: int, chunk: int, size: int) -> int:
     return max(0, min(size, total - chunk * size))
 
 
+def _die_with_parent(parent_pid: int) -> None:
+    """Pool workers end when the verification does: a SIGTERM or SIGKILL to the parent alone left
+    them computing their chunks for nobody, on every core (Linux: PR_SET_PDEATHSIG)."""
+    import ctypes
+    import signal
+
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
+    if os.getppid() != parent_pid:  # the parent died before the request above: nothing will signal
+        os._exit(1)
+
+
 def run_chunk(
     chunk: int, n: int, families: tuple[str, ...], seed: int, duration_s: float, policy_path: Path | None, size: int
 ) -> dict:
@@ -391,7 +404,9 @@ def verify(
         import multiprocessing
 
         ctx = multiprocessing.get_context("spawn")  # no MuJoCo or ONNX state inherited from the parent
-        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+        with concurrent.futures.ProcessPoolExecutor(
+            workers, mp_context=ctx, initializer=_die_with_parent, initargs=(os.getpid(),)
+        ) as pool:
             for fut in concurrent.futures.as_completed([pool.submit(run_chunk, *a) for a in args]):
                 keep(fut.result())
 

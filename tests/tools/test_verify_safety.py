@@ -103,3 +103,54 @@ def test_the_policy_behind_the_layer_sees_the_setpoints_the_layer_sent():
     assert not cmd[0].any() and not acc[0].any()  # at rest before the first command
     assert np.all(np.sign(cmd[2]) == [1, -1, 1, -1, 1, -1])  # then moving the way it was told
     assert np.abs(acc[1]).max() > 0.5
+
+
+def test_killing_a_verification_ends_its_workers(tmp_path):
+    # A parallel run's pool workers must not outlive it (before, a SIGKILL to the command left two
+    # workers computing chunks for nobody on both cores).
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    def workers_of(pid: int) -> list[int]:
+        out = []
+        for d in Path("/proc").iterdir():
+            if d.name.isdigit():
+                try:
+                    ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+                    cmd = (d / "cmdline").read_bytes()
+                except (OSError, IndexError, ValueError):
+                    continue
+                if ppid == pid and b"spawn_main" in cmd and b"resource_tracker" not in cmd:
+                    out.append(int(d.name))
+        return out
+
+    args = ["verify-safety", "--episodes", "400", "--duration-s", "0.5", "--workers", "2"]
+    proc = subprocess.Popen([sys.executable, "-m", "tools.cli", *args, "--json", str(tmp_path / "r.json")])
+    try:
+        deadline = time.monotonic() + 120
+        while len(kids := workers_of(proc.pid)) < 2 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert len(kids) == 2, "the pool did not start"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        deadline = time.monotonic() + 30
+        alive = kids
+        while alive and time.monotonic() < deadline:
+            time.sleep(0.2)
+            alive = [k for k in kids if Path(f"/proc/{k}").exists() and b"spawn_main" in _cmdline(k)]
+        assert not alive, f"workers {alive} outlived the verification"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+def _cmdline(pid: int) -> bytes:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read()
+    except OSError:
+        return b""
