@@ -186,10 +186,12 @@ class Controller:
             # A plausible jump is what full speed covers between the two samples: one cycle in
             # lockstep; in realtime the samples' own spacing, which a late cycle stretches (up to
             # the stale-feedback limit, past which the feedback is refused anyway).
-            dt = self.cycle_s
+            dt, age = self.cycle_s, None
+            stale_s = self.stale_feedback_cycles * self.cycle_s
             if self.mode == "realtime":
+                age = time.monotonic() - fb.stamp_s  # per drive, since its feedback arrived
                 spacing = np.nan_to_num(fb.stamp_s - fb_prev.stamp_s)
-                dt = min(max(dt, float(spacing.max())), (self.stale_feedback_cycles + 1) * self.cycle_s)
+                dt = min(max(dt, float(spacing.max())), stale_s + self.cycle_s)
             if not np.all(np.isfinite(fb.q_rad)) or not np.all(np.isfinite(fb.dq_rad_s)):
                 self._stop("non-finite feedback")
             elif fb.rejected > rejected0:
@@ -204,23 +206,17 @@ class Controller:
                 self._stop(f"EMCY {self.master.emcy[0][1]:#06x} from node {self.master.emcy[0][0]}")
             elif self._overrun_run > self.tolerated_overruns:
                 self._stop(f"overruns: {self._overrun_run} in a row (tolerated {self.tolerated_overruns})")
-            elif (
-                self.mode == "realtime"
-                and np.nanmax(time.monotonic() - fb.stamp_s) > self.stale_feedback_cycles * self.cycle_s
-            ):
+            elif age is not None and np.nanmax(age) > stale_s:
                 self._stop("stale feedback")
             rejected0, lost0 = fb.rejected, fb.lost
             q = fb.q_rad if np.all(np.isfinite(fb.q_rad)) else setpoint_q
             dq = fb.dq_rad_s if np.all(np.isfinite(fb.dq_rad_s)) else np.zeros(N_JOINTS)
-            if self.mode == "realtime":
+            if age is not None:
                 # Latency compensation: the drives sampled this feedback up to a cycle (their clock
                 # is not ours) before now; the arm has moved on by dq x age since. Without it, the
                 # age reads as lag behind the setpoint and the tracking check brakes a healthy arm.
                 # Bounded by the stale-feedback limit above; lockstep feedback is fresh by design.
-                age = np.clip(
-                    np.nan_to_num(time.monotonic() - fb.stamp_s), 0.0, self.stale_feedback_cycles * self.cycle_s
-                )
-                q = q + dq * age
+                q = q + dq * np.clip(np.nan_to_num(age), 0.0, stale_s)
             obs, clear = self.builder.build(q, dq, self.episode.target_xyz, self.tc, last_cmd, last_acc)
             tp = time.perf_counter()
             if self.state == ControllerState.RUNNING and self.cycle % self.policy_every == 0:

@@ -118,16 +118,16 @@ def load_checkpoint(path: Path, *, older_layout_ok: bool = False) -> dict[str, A
         raise CheckpointError(
             f"{path}: format {payload.get('format') if isinstance(payload, dict) else '?'!r}, expected {FORMAT!r}"
         )
-    layout = json.loads(payload["observation_layout"])
-    if layout != LAYOUT.to_dict():
-        older = ObservationLayout.from_dict(layout)
-        if not older_layout_ok or LAYOUT.mismatch(older) is not None:
-            raise CheckpointError(
-                f"{path}: observation layout {layout['version']} of size {layout['size']} does not match this "
-                f"build's {LAYOUT.version} of size {LAYOUT.size}"
-                + ("" if older_layout_ok else " (only evaluation takes an older layout)")
-            )
-    payload["layout"] = ObservationLayout.from_dict(layout)
+    raw = json.loads(payload["observation_layout"])
+    layout = ObservationLayout.from_dict(raw)
+    consistent = raw == layout.to_dict()  # a recorded size that disagrees with the fields is damage
+    if raw != LAYOUT.to_dict() and (not older_layout_ok or not consistent or LAYOUT.mismatch(layout) is not None):
+        raise CheckpointError(
+            f"{path}: observation layout {layout.version} of size {layout.size} does not match this "
+            f"build's {LAYOUT.version} of size {LAYOUT.size}"
+            + ("" if older_layout_ok else " (only evaluation takes an older layout)")
+        )
+    payload["layout"] = layout
     if payload["robot_id"] != ROBOT_ID:
         raise CheckpointError(f"{path}: robot {payload['robot_id']!r}, this build is {ROBOT_ID!r}")
     payload["config"] = json.loads(payload["config"])

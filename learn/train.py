@@ -55,8 +55,8 @@ def code_version() -> str:
         return "unknown"
 
 
-def make_agent(cfg: TrainConfig, obs_size: int = LAYOUT.size):
-    n = obs_size
+def make_agent(cfg: TrainConfig, n: int = LAYOUT.size):
+    """The agent of `cfg` for observations of `n` floats."""
     if cfg.algo == "dqn":
         return DQNAgent(n, cfg.hidden, cfg.critic_lr, cfg.gamma, cfg.tau, cfg.dqn_epsilon)
     return DDPGAgent(

@@ -171,6 +171,7 @@ def run_episode(
                 run_wall_s = time.perf_counter() - t_run
                 frames = master.sent_frames[n0:]  # the bus load of the run, not of the set-up before it
             stats = finish()
+        arm_scheduling = stats.pop("arm_scheduling")
         injector = None
     else:
         channel = f"hil-{uuid.uuid4().hex[:8]}"  # one private virtual bus per run
@@ -203,6 +204,7 @@ def run_episode(
                     arm.advance(1.0)
                 frames = master.sent_frames[n0:]
         stats = _arm_stats(arm)
+        arm_scheduling = scheduling  # one process: the arm's threads share the controller's
     cycles = len(ctl.telemetry.t_s)
     # Bus time: cycles x period in lockstep; in realtime the wall time the run took (the drives
     # send on their own clock, enabling included).
@@ -236,7 +238,7 @@ def run_episode(
         "done": ctl.state in (ControllerState.DONE, ControllerState.FAULT),
         "faults_injected": [] if injector is None else [f.kind for f, _ in injector.injected],
         "arm_process": arm_process,
-        "scheduling": {"controller": scheduling, "arm": stats.pop("arm_scheduling", scheduling)},
+        "scheduling": {"controller": scheduling, "arm": arm_scheduling},
     }
 
 

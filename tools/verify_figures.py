@@ -42,7 +42,9 @@ def clearance_samples(chunks: list[dict]) -> dict[tuple[str, str], np.ndarray]:
 
 def compute_histogram(chunks: list[dict]) -> np.ndarray:
     """Cycle counts per whole microsecond of layer compute, over every chunk."""
-    hist = np.zeros(20_001, np.int64)
+    from tools.verify_safety import HIST_US
+
+    hist = np.zeros(HIST_US + 1, np.int64)
     for c in chunks:
         for d in c["per_policy"].values():
             for us, n in d["compute_hist"].items():
