@@ -168,6 +168,16 @@ class ClearanceRows:
         self.is_conductor_row = np.zeros(self.n_rows, bool)
         for i in range(N_ARM):
             self.is_conductor_row[i * h : i * h + nc] = True
+        # Which capsules each row's distance moves with (one, or both of a self pair): a row changes
+        # no faster than the capsules' points move (the monitor's bound between its stop samples).
+        self.is_hazard_row = np.zeros(self.n_rows, bool)
+        self.is_hazard_row[: N_CAPS * h] = True  # capsule to conductor or obstacle (not ground, not self)
+        self.row_capsules = np.zeros((self.n_rows, N_CAPS))
+        for i in range(N_CAPS):
+            self.row_capsules[i * h : (i + 1) * h, i] = 1.0
+            self.row_capsules[N_CAPS * h + i, i] = 1.0
+        for k, (i, j) in enumerate(pairs):
+            self.row_capsules[N_CAPS * h + N_CAPS + k, [i, j]] = 1.0
 
     def evaluate(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Distances (n_rows,) and their Jacobians (n_rows, 6) at q."""

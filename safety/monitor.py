@@ -3,11 +3,19 @@
 The filter's guarantee is about the QP's answer; smoothing changes the command after it. So the
 monitor checks the next setpoint itself, and the jerk-limited stop from it: finite numbers, joint
 positions, speeds, accelerations and jerk within limits, and every clearance held at the setpoint
-and at samples along the stop, from exact capsule distances (not the filter's linearization). It
+and along the stop, from exact capsule distances (not the filter's linearization). It
 uses looser thresholds than the filter: the MAD plus position uncertainty plus the tracking budget
 (the arm lags its setpoints by up to that), and the tracking budget for contact; so it trips only
 when something upstream has gone wrong, yet what it passes keeps the real arm clear.
 If a check fails, the caller sends the brake instead.
+
+Along the stop, the clearances are evaluated at samples and bounded between them: a row's distance
+changes no faster than its capsules' points move, and a point moves at most sum_j R_j |dq_j| (R_j a
+bound on its distance from joint j's axis, from the DH lengths), so over an interval of path length
+L between samples with slacks s0 and s1 the slack stays >= (s0 + s1 - L) / 2. Samples alone let a
+fast stop pass through a thin conductor between two of them: in the 10,000-episode verification the
+tool, swung by the wrist at 2.8 rad/s, had a stop that crossed its target conductor between samples
+125 mm apart, and struck it.
 """
 
 from __future__ import annotations
@@ -20,7 +28,17 @@ import ruckig
 
 from core.compiled import CompiledFunction
 from core.kinematics import Kinematics
-from core.robot import DDDQ_MAX_RAD_S3, DDQ_MAX_RAD_S2, DQ_MAX_RAD_S, N_JOINTS, Q_MAX_RAD, Q_MIN_RAD
+from core.robot import (
+    DDDQ_MAX_RAD_S3,
+    DDQ_MAX_RAD_S2,
+    DH_A_M,
+    DH_D_M,
+    DQ_MAX_RAD_S,
+    N_JOINTS,
+    Q_MAX_RAD,
+    Q_MIN_RAD,
+    Capsule,
+)
 from core.scene import SceneGeometry
 from core.smoothing import Setpoint
 from safety.constraints import ClearanceRows, rows_sx
@@ -60,6 +78,30 @@ def monitor_rows(
     )
 
 
+def capsule_reach_m(capsules: tuple[Capsule, ...]) -> np.ndarray:
+    """(n_capsules, 6): an upper bound, over all configurations, on the distance of any point of each
+    capsule from the axis of each joint (0 where the joint does not move it). Joint j turns DH frames
+    j+1.. about the z axis through frame j's origin; a point fixed in frame f lies within the DH
+    links' translations (|(d_i, a_i)| for i = j..f-1) plus its offset in frame f of that origin."""
+    link = np.hypot(DH_D_M, DH_A_M)
+    reach = np.zeros((len(capsules), N_JOINTS))
+    for c, cap in enumerate(capsules):
+        offset = max(float(np.linalg.norm(cap.point_a_m)), float(np.linalg.norm(cap.point_b_m)))
+        for j in range(cap.frame):
+            reach[c, j] = float(link[j : cap.frame].sum()) + offset
+    return reach
+
+
+def joint_travel_bound(v0, v1, dt, a, fabs=np.abs, fmin=np.minimum, fmax=np.maximum):
+    """The largest distance each joint can travel in dt, from speed |v0| to |v1|, with |acceleration|
+    <= a: the integral of the highest |v| those allow (it rises at a from both ends to a peak).
+    Elementwise; numpy by default, CasADi with its fabs, fmin and fmax."""
+    u0, u1 = fabs(v0), fabs(v1)
+    t_peak = fmin(fmax((u1 - u0 + a * dt) / (2 * a), 0.0), dt)
+    peak = u0 + a * t_peak
+    return 0.5 * (t_peak * (u0 + peak) + (dt - t_peak) * (peak + u1))
+
+
 class Monitor:
     """Allocated once; `check` each cycle."""
 
@@ -93,23 +135,48 @@ class Monitor:
             "m1", [arm.q, arm.tool, ca.reshape(hazards.T, -1, 1)], [ca.vertcat(*[rows[i] for i in active])]
         )
         n = stop_samples + 1  # the setpoint and the samples of its stop
-        qs = ca.MX.sym("qs", N_JOINTS, n)
+        qs, vs = ca.MX.sym("qs", N_JOINTS, n), ca.MX.sym("vs", N_JOINTS, n)
+        a0 = ca.MX.sym("a0", N_JOINTS)  # the setpoint's acceleration
+        dt = ca.MX.sym("dt")  # time between stop samples
         tool, haz = ca.MX.sym("tool", 2), ca.MX.sym("haz", h * 7)
         # A loop over one compiled copy of the rows (map), not n inlined copies: small code, fast build.
         d = one.map(n, "serial")(qs, ca.repmat(tool, 1, n), ca.repmat(haz, 1, n))
         d_min = ca.DM(self.rows.d_min[active])
-        slack = d - ca.repmat(d_min, 1, n)
+        slack = d - ca.repmat(d_min, 1, n)  # (rows, samples)
+        # Between samples (module docstring): each row's slack stays >= (s0 + s1 - L) / 2, with L its
+        # capsules' reach times each joint's largest travel over the interval.
+        acc = ca.repmat(ca.DM(DDQ_MAX_RAD_S2 * (1 + 1e-3)), 1, n - 1)
+        travel = joint_travel_bound(vs[:, :-1], vs[:, 1:], dt, acc, ca.fabs, ca.fmin, ca.fmax)
+        # No joint is faster anywhere in a stop than |v0| + a0^2 / (2 j) (an acceleration still
+        # pushing on ramps down at the jerk limit first; a braking one only slows it): a joint at
+        # rest does not move at all, however long the interval.
+        top = ca.fabs(vs[:, 0]) + a0 * a0 / (2 * ca.DM(DDDQ_MAX_RAD_S3 * (1 - 1e-3)))
+        travel = ca.fmin(travel, dt * ca.repmat(top, 1, n - 1))
+        # Only rows to conductors and obstacles, the thin hazards a stop can pass through between
+        # samples. The ground and the arm's own links (>= 4.6 cm radius) are left to the samples: the
+        # capsule-wide bound is loose there (a tool swung at speed beside the forearm was refused for
+        # its tip's travel, though only its base passes the forearm), and the ground is a plane the
+        # samples bracket.
+        swept = [k for k, r in enumerate(active) if self.rows.is_hazard_row[r]]
+        row_reach = ca.DM(self.rows.row_capsules[active[swept]] @ capsule_reach_m(kinematics.capsules))
+        s_swept = slack[swept, :]
+        between = 0.5 * (s_swept[:, :-1] + s_swept[:, 1:] - row_reach @ travel)
         # The joints' room to their position limits at every sample, in the same call.
         room = ca.fmin(qs - ca.repmat(ca.DM(Q_MIN_RAD), 1, n), ca.repmat(ca.DM(Q_MAX_RAD), 1, n) - qs)
-        fn = ca.Function(f"hs_monitor_{h}h_{len(active)}r_{n}s", [qs, tool, haz], [ca.mmin(slack), ca.mmin(room)])
+        lowest = (
+            ca.fmin(ca.mmin(slack), ca.mmin(between)) if swept else ca.mmin(slack) if len(active) else ca.MX(np.inf)
+        )
+        fn = ca.Function(
+            f"hs_monitor_swept_{h}h_{len(active)}r_{n}s", [qs, vs, a0, dt, tool, haz], [lowest, ca.mmin(room)]
+        )
         self._fn = CompiledFunction(fn)
         table = np.concatenate([scene.hazard_segments_m.reshape(-1, 6), scene.hazard_radii_m[:, None]], axis=1)
-        self._fn.bind(1, kinematics.tool_params)
-        self._fn.bind(2, table.ravel())
-        self._n_rows = len(active)
+        self._fn.bind(4, kinematics.tool_params)
+        self._fn.bind(5, table.ravel())
         self._samples = stop_samples
         self._fractions = (np.arange(stop_samples) + 1.0) / stop_samples
         self._qs = np.zeros((n, N_JOINTS))
+        self._vs = np.zeros((n, N_JOINTS))
         # |q| <= 2 pi is the UR10 range (symmetric), so one table serves every check.
         self._limits = np.concatenate(
             [
@@ -154,14 +221,16 @@ class Monitor:
         if res not in (ruckig.Result.Working, ruckig.Result.Finished):
             return MonitorResult(False, "no stop trajectory", float("nan"), 0.0)
         duration = self._traj.duration
-        self._qs[0] = q
+        self._qs[0], self._vs[0] = q, dq
         at = self._traj.at_time
         for k, f in enumerate(self._fractions, start=1):
-            self._qs[k] = at(duration * f)[0]
-        lowest, room = self._fn.call_free((0,), self._qs.ravel())
+            self._qs[k], self._vs[k], _ = at(duration * f)
+        lowest, room = self._fn.call_free(
+            (0, 1, 2, 3), self._qs.ravel(), self._vs.ravel(), ddq, duration / self._samples
+        )
         if room[0] < 0.0:
             return MonitorResult(False, "joint position limit while stopping", float("nan"), duration)
-        slack = float(lowest[0])
-        if not slack >= 0.0:
-            return MonitorResult(False, "clearance at the setpoint or along its stop", slack, duration)
-        return MonitorResult(True, "", slack, duration)
+        lowest = float(lowest[0])
+        if not lowest >= 0.0:
+            return MonitorResult(False, "clearance at the setpoint or along its stop", lowest, duration)
+        return MonitorResult(True, "", lowest, duration)

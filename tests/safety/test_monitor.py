@@ -1,0 +1,132 @@
+"""The monitor's check along a stop: samples, and the bound between them."""
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from core.kinematics import Kinematics
+from core.robot import HOME_Q_RAD, N_JOINTS, RobotDescription, ToolSpec
+from core.scene import SceneGeometry
+from core.smoothing import Setpoint
+from safety.monitor import Monitor, capsule_reach_m, joint_travel_bound
+
+TOOL = ToolSpec(length_m=1.2, radius_m=0.03)
+KIN = Kinematics(RobotDescription(tool=TOOL))
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(0.0, 3.0), st.floats(0.5, 10.0), st.floats(0.005, 0.2), st.integers(0, 2**32 - 1))
+def test_joint_travel_bound_covers_every_path_the_acceleration_limit_allows(v0, a, dt, seed):
+    # A random speed profile with |acceleration| <= a: its travel never exceeds the bound, and the
+    # extreme profile (full acceleration up from both ends to a peak) reaches it.
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0.0, dt, 4001)
+    v = v0 + np.concatenate([[0.0], np.cumsum(rng.uniform(-a, a, t.size - 1) * np.diff(t))])
+    bound = float(joint_travel_bound(np.array([v[0]]), np.array([v[-1]]), dt, np.array([a]))[0])
+    assert np.trapezoid(np.abs(v), t) <= bound + 1e-9
+    peak = np.minimum(abs(v[0]) + a * t, abs(v[-1]) + a * (dt - t))
+    assert abs(np.trapezoid(peak, t) - bound) <= 1e-6 * (1 + bound)
+
+
+def _axis_distance(frames: np.ndarray, j: int, p: np.ndarray) -> float:
+    """Distance of point p from joint j's axis: the z axis of DH frame j through its origin."""
+    o, z = frames[j][:3, 3], frames[j][:3, 2]
+    r = p - o
+    return float(np.linalg.norm(r - (r @ z) * z))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(-np.pi, np.pi), min_size=N_JOINTS, max_size=N_JOINTS))
+def test_capsule_reach_bounds_every_points_distance_from_each_joint_axis(q):
+    reach = capsule_reach_m(KIN.capsules)
+    q = np.asarray(q)
+    frames = KIN.frames(q)
+    seg = KIN.segments(q)
+    for c in range(KIN.n_capsules):
+        for s in np.linspace(0.0, 1.0, 5):
+            p = (1 - s) * seg[c, 0] + s * seg[c, 1]
+            for j in range(N_JOINTS):
+                if reach[c, j] == 0.0:
+                    # Not moved by joint j: turning it leaves the capsule where it is.
+                    dq = np.zeros(N_JOINTS)
+                    dq[j] = 0.3
+                    assert np.allclose(KIN.segments(q + dq)[c], seg[c], atol=1e-12)
+                else:
+                    assert _axis_distance(frames, j, p) <= reach[c, j] + 1e-9
+
+
+def _scene(conductor_m: np.ndarray) -> SceneGeometry:
+    """One thin target conductor, 0.4 m long along z through `conductor_m`, nothing else."""
+    seg = np.array([[conductor_m - [0, 0, 0.2], conductor_m + [0, 0, 0.2]]])
+    none = np.zeros((0, 2, 3))
+    return SceneGeometry(("A",), seg, np.array([0.01]), (), none, np.zeros(0), clearance_m=0.3)
+
+
+def test_a_stop_that_sweeps_through_a_conductor_between_its_samples_is_refused():
+    # The wrist swings the tool at full speed; its stop sweeps the tip ~0.9 m. A conductor placed on
+    # the tip's path halfway between two stop samples is clear of every sample (the tool may touch
+    # its target, and these are 7 cm away), yet the stop passes through it: the tool would strike
+    # its conductor at speed (the 10,000-episode verification found this). The check between
+    # samples refuses it; with the conductor off the path the same stop passes.
+    dq = np.zeros(N_JOINTS)
+    dq[4] = -np.pi
+    sp = Setpoint(HOME_Q_RAD.copy(), dq, np.zeros(N_JOINTS))
+    far = Monitor(
+        KIN,
+        _scene(np.array([3.0, 3.0, 3.0])),
+        position_uncertainty_m=0.0,
+        target_conductor=0,
+        cycle_s=0.002,
+        tracking_error_m=0.03,
+    )
+    assert far.check(sp, sp).ok
+    samples = far._qs.copy()
+    tips = np.array([KIN.tip(q) for q in samples])
+    gaps = np.linalg.norm(np.diff(tips, axis=0), axis=1)
+    k = int(np.argmax(gaps))
+    assert gaps[k] > 0.12  # far apart: the regime in which sampling alone misses a thin conductor
+    mid = 0.5 * (samples[k] + samples[k + 1])
+    on_path = Monitor(
+        KIN,
+        _scene(KIN.tip(mid)),
+        position_uncertainty_m=0.0,
+        target_conductor=0,
+        cycle_s=0.002,
+        tracking_error_m=0.03,
+    )
+    active = np.flatnonzero(on_path.rows.active)
+    sample_slack = min(float(np.min(on_path.rows.evaluate(q)[0][active] - on_path.rows.d_min[active])) for q in samples)
+    assert sample_slack > 0.0  # every sample passes on its own
+    res = on_path.check(sp, sp)
+    assert not res.ok and "along its stop" in res.reason
+    assert res.min_slack_m < 0.0
+    # A slow swing of the tool onto the same conductor is no strike: the wrist at 0.3 rad/s stops
+    # within a few centimetres, and the check lets it through where it does not reach the conductor.
+    slow = Setpoint(HOME_Q_RAD.copy(), dq * 0.05, np.zeros(N_JOINTS))
+    assert on_path.check(slow, slow).ok
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(st.floats(-1.0, 1.0), min_size=N_JOINTS, max_size=N_JOINTS),
+    st.lists(st.floats(-1.0, 1.0), min_size=N_JOINTS, max_size=N_JOINTS),
+)
+def test_no_joint_in_a_stop_is_faster_than_the_bound_the_check_assumes(v, a):
+    # The between-samples bound takes |v0| + a0^2 / (2 j) as each joint's top speed in the stop
+    # (Ruckig's jerk-limited stop, as the monitor computes it); a joint at rest stays at rest.
+    import ruckig
+
+    from core.robot import DDDQ_MAX_RAD_S3, DDQ_MAX_RAD_S2, DQ_MAX_RAD_S
+
+    v0, a0 = np.asarray(v) * DQ_MAX_RAD_S, np.asarray(a) * DDQ_MAX_RAD_S2
+    otg, inp, traj = ruckig.Ruckig(N_JOINTS), ruckig.InputParameter(N_JOINTS), ruckig.Trajectory(N_JOINTS)
+    inp.control_interface = ruckig.ControlInterface.Velocity
+    inp.synchronization = ruckig.Synchronization.No
+    inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0] * 6, v0.tolist(), a0.tolist()
+    inp.target_velocity, inp.target_acceleration = [0.0] * N_JOINTS, [0.0] * N_JOINTS
+    inp.max_velocity, inp.max_acceleration = list(DQ_MAX_RAD_S * 1.01), list(DDQ_MAX_RAD_S2)
+    inp.max_jerk = list(DDDQ_MAX_RAD_S3)
+    assert otg.calculate(inp, traj) in (ruckig.Result.Working, ruckig.Result.Finished)
+    top = np.abs(v0) + a0 * a0 / (2 * DDDQ_MAX_RAD_S3 * (1 - 1e-3))
+    for t in np.linspace(0.0, traj.duration, 400):
+        assert np.all(np.abs(traj.at_time(t)[1]) <= top + 1e-9)
