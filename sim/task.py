@@ -273,6 +273,12 @@ class LiveLineReach(base.Task):
         self._last_command = np.array(dq_rad_s, float)
         self._last_accel = np.array(ddq_rad_s2, float)
 
+    def evaluate_step(self, physics: mujoco.Physics) -> float:
+        """Outcome and reward of the control step that just ended, for tools that step the physics
+        through their own command path (the safety layer in `eval --safety on`); returns the reward."""
+        self._evaluate(physics)
+        return float(self._reward)
+
     def _evaluate(self, physics: mujoco.Physics) -> None:
         """Outcome and reward from the true scene after a control step."""
         q = physics.data.qpos[:N_JOINTS]

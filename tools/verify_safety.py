@@ -86,6 +86,9 @@ class Counts:
     """Layer compute time per cycle in whole microseconds (the last bin holds everything longer)."""
     compute_max_us: float = 0.0
     brake_causes: Counter = field(default_factory=Counter)
+    episode_return: float = 0.0
+    """The task's reward summed over the control steps of one trained-policy episode (not summed
+    across episodes, not in the report: `hotstick eval --safety on` reads it per episode)."""
 
     def add_compute(self, us: float) -> None:
         self.compute_hist[min(HIST_US, int(us))] += 1
@@ -274,12 +277,13 @@ def run_episode(
         c.collisions += int(bad_x)
         c.limit_violations += int(bad_l)
         failed = failed or bad_c or bad_x or bad_l
-        if (
-            policy is not None
-            and np.linalg.norm(clear.tip_xyz_m - task.episode.target_xyz) <= task.config.success_tolerance_m
-        ):
-            c.successes += 1
-            break
+        if policy is not None:
+            reached = np.linalg.norm(clear.tip_xyz_m - task.episode.target_xyz) <= task.config.success_tolerance_m
+            if reached or (i + 1) % substeps == 0:
+                c.episode_return += task.evaluate_step(physics)
+            if reached:
+                c.successes += 1
+                break
     c.brakes += int(layer.braking)
     if layer.braking:
         c.brake_causes[layer.cause.split(" (")[0]] += 1
@@ -542,6 +546,8 @@ def safe_evaluate(
         outcome = Outcome.COLLISION if failed else (Outcome.SUCCESS if c.successes else Outcome.INCOMPLETE)
         task = env.task
         records.append(
-            EpisodeRecord(outcome, task.episode.region, 0.0, c.physics_steps, c.min_clearance_m, c.min_clearance_m)
+            EpisodeRecord(
+                outcome, task.episode.region, c.episode_return, c.physics_steps, c.min_clearance_m, c.min_clearance_m
+            )
         )
     return records

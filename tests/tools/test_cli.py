@@ -2,6 +2,8 @@ import json
 import subprocess
 import sys
 
+import numpy as np
+
 from core.scenario import load_scenario
 from tools.cli import main
 
@@ -84,3 +86,5 @@ def test_eval_takes_an_onnx_artifact_with_the_safety_layer_on(tmp_path):
     assert r["episodes"] == 2 and r["safety"] and r["algo"] == "per-ddpg"
     assert r["collision_rate"] == 0.0  # with the layer in the loop nothing is touched or entered
     assert abs(r["success_rate"] + r["collision_rate"] + r["incomplete_rate"] - 1.0) < 1e-9
+    # The task's reward, summed over the control steps the layer drove (it read 0.00 before).
+    assert np.isfinite(r["mean_return"]) and r["mean_return"] != 0.0
