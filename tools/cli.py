@@ -292,10 +292,21 @@ class VerifySafety:
     run again resumes a killed verification, and a larger --episodes extends a finished one."""
     workers: int = 1
     """Processes running chunks of episodes in parallel."""
+    replay: str | None = None
+    """CHUNK:EPISODE: run that one episode again, as the verification with these --scenarios, --seed,
+    --duration-s and --policy ran it (a report's failed_episodes name them), and print what happened."""
+    trace: Path | None = None
+    """With --replay: also write the episode's trace per physics step as CSV."""
 
     def run(self) -> int:
         from tools.verify_safety import main as verify
+        from tools.verify_safety import replay_main
 
+        if self.replay is not None:
+            return replay_main(self.replay, self.scenarios, self.seed, self.duration_s, self.policy, self.trace)
+        if self.trace is not None:
+            print("error: --trace goes with --replay CHUNK:EPISODE", file=sys.stderr)
+            return 2
         return verify(self.episodes, self.scenarios, self.seed, self.duration_s, self.policy, self.json, self.workers)
 
 

@@ -227,8 +227,32 @@ def drive_to_setpoint(physics, setpoint) -> None:
     physics.step()
 
 
+TRACE_COLUMNS = (
+    "t_s",
+    "tracking_error_m",
+    "min_clearance_m",
+    "tip_to_target_m",
+    "contacts",
+    "clearance_violation",
+    "collision",
+    "limit_violation",
+    "braking",
+    "backup",
+    "filter_status",
+    "active",
+    "cause",
+)
+"""Columns of a replayed episode's per-physics-step trace (`verify-safety --replay`)."""
+
+
 def run_episode(
-    env, layer_for, nominal_kind: str, rng: np.random.Generator, duration_s: float, policy: Callable | None = None
+    env,
+    layer_for,
+    nominal_kind: str,
+    rng: np.random.Generator,
+    duration_s: float,
+    policy: Callable | None = None,
+    trace: list | None = None,
 ) -> Counts:
     ts = env.reset()
     task, physics = env.task, env.physics
@@ -277,6 +301,26 @@ def run_episode(
         c.collisions += int(bad_x)
         c.limit_violations += int(bad_l)
         failed = failed or bad_c or bad_x or bad_l
+        if trace is not None:
+            lag = float(np.sqrt(np.max(np.sum((kin.points(q) - kin.points(sp.q_rad)) ** 2, axis=1))))
+            fr = r.filter
+            trace.append(
+                (
+                    float(physics.data.time),
+                    lag,
+                    m if math.isfinite(m) else float(clear.obstacle_distance_m.min()),
+                    float(np.linalg.norm(clear.tip_xyz_m - task.episode.target_xyz)),
+                    int(physics.data.ncon),
+                    int(bad_c),
+                    int(bad_x),
+                    int(bad_l),
+                    int(r.braking),
+                    int(r.backup),
+                    fr.status.name if fr is not None else "",
+                    fr.active if fr is not None else "",
+                    r.cause,
+                )
+            )
         if policy is not None:
             reached = np.linalg.norm(clear.tip_xyz_m - task.episode.target_xyz) <= task.config.success_tolerance_m
             if reached or (i + 1) % substeps == 0:
@@ -316,11 +360,9 @@ def _die_with_parent(parent_pid: int) -> None:
         os._exit(1)
 
 
-def run_chunk(
-    chunk: int, n: int, families: tuple[str, ...], seed: int, duration_s: float, policy_path: Path | None, size: int
-) -> dict:
-    """Episodes `chunk * size ...` of a verification: a fresh env and RNG seeded by (seed, chunk), so a
-    chunk gives the same counts whether it runs alone, in a worker, or after a restart."""
+def _chunk_start(chunk: int, families: tuple[str, ...], seed: int, policy_path: Path | None):
+    """What a chunk's episodes run with: the nominal kinds, the trained policy, the family, and a fresh
+    env, RNG and layer cache seeded by (seed, chunk)."""
     kinds = _kinds(policy_path)
     trained = None
     if policy_path is not None:
@@ -329,16 +371,69 @@ def run_chunk(
         onnx = OnnxPolicy(policy_path)
         trained = lambda obs, k: onnx.infer(obs).action_rad_s.astype(float)  # noqa: E731
     family = families[chunk % len(families)]
-    ss = np.random.SeedSequence([seed, chunk])
-    env_seed, rng_seed = ss.generate_state(2)
+    env_seed, rng_seed = np.random.SeedSequence([seed, chunk]).generate_state(2)
     env = make_env(FamilyEpisodes(family), TaskConfig(), seed=int(env_seed))
-    rng = np.random.default_rng(int(rng_seed))
-    layer_for = LayerPerScene(SafetyConfig())
+    return kinds, trained, family, env, np.random.default_rng(int(rng_seed)), LayerPerScene(SafetyConfig())
+
+
+def run_chunk(
+    chunk: int, n: int, families: tuple[str, ...], seed: int, duration_s: float, policy_path: Path | None, size: int
+) -> dict:
+    """Episodes `chunk * size ...` of a verification: a fresh env and RNG seeded by (seed, chunk), so a
+    chunk gives the same counts whether it runs alone, in a worker, or after a restart."""
+    kinds, trained, family, env, rng, layer_for = _chunk_start(chunk, families, seed, policy_path)
     per = {k: Counts() for k in kinds}
+    failed = []
     for e in range(n):
         kind = kinds[(chunk * size + e) % len(kinds)]
-        per[kind].add(run_episode(env, layer_for, kind, rng, duration_s, trained if kind == "trained" else None))
-    return {"chunk": chunk, "episodes": n, "family": family, "per_policy": {k: c.to_dict() for k, c in per.items()}}
+        c = run_episode(env, layer_for, kind, rng, duration_s, trained if kind == "trained" else None)
+        per[kind].add(c)
+        if c.clearance_violations + c.collisions + c.limit_violations + c.tracking_exceeded:
+            failed.append(
+                {
+                    "replay": f"{chunk}:{e}",
+                    "policy": kind,
+                    "family": family,
+                    **{k: getattr(c, k) for k in ("clearance_violations", "collisions", "limit_violations")},
+                    "tracking_exceeded": c.tracking_exceeded,
+                }
+            )
+    return {
+        "chunk": chunk,
+        "episodes": n,
+        "family": family,
+        "per_policy": {k: c.to_dict() for k, c in per.items()},
+        "failed_episodes": failed,
+    }
+
+
+def replay(
+    chunk: int,
+    episode: int,
+    families: tuple[str, ...],
+    seed: int,
+    duration_s: float,
+    policy_path: Path | None,
+    size: int = CHUNK_EPISODES,
+) -> tuple[str, Counts, list[tuple]]:
+    """Episode `episode` of chunk `chunk` exactly as the verification ran it (the chunk's env and RNG
+    advance through the episodes before it), with a trace of every physics step of that episode."""
+    if not 0 <= episode < size:
+        raise ValueError(f"episode {episode} is not in a chunk of {size}")
+    kinds, trained, _, env, rng, layer_for = _chunk_start(chunk, families, seed, policy_path)
+    trace: list[tuple] = []
+    for e in range(episode + 1):
+        kind = kinds[(chunk * size + e) % len(kinds)]
+        c = run_episode(
+            env,
+            layer_for,
+            kind,
+            rng,
+            duration_s,
+            trained if kind == "trained" else None,
+            trace if e == episode else None,
+        )
+    return kind, c, trace
 
 
 def verify(
@@ -429,6 +524,8 @@ def verify(
     report["duration_s"] = duration_s
     report["code_sha256"] = meta["code_sha256"]
     report["per_policy"] = {k: v.report() for k, v in per.items()}
+    # Where the failures were, to replay with `verify-safety --replay CHUNK:EPISODE`.
+    report["failed_episodes"] = [f for k in range(n_chunks) for f in done[k].get("failed_episodes", [])][:100]
     report["config"] = {
         "clearance_margin_m": cfg.clearance_margin_m,
         "contact_margin_m": cfg.contact_margin_m,
@@ -520,7 +617,60 @@ def main(
         f"monitor backups {r['backups']} cycles; brakes {r['brakes']}: "
         + ", ".join(f"{k} {v}" for k, v in r["brake_causes"].items())
     )
+    for f in r["failed_episodes"]:
+        print(
+            f"  failed: --replay {f['replay']} ({f['policy']}, {f['family']}): clearance {f['clearance_violations']}, "
+            f"collisions {f['collisions']}, limits {f['limit_violations']}, tracking {f['tracking_exceeded']} steps"
+        )
     failures = r["clearance_violations"] + r["collisions"] + r["limit_violations"] + r["tracking_exceeded"]
+    return 0 if failures == 0 else 1
+
+
+def replay_main(
+    spec: str, families: tuple[str, ...], seed: int, duration_s: float, policy: Path | None, trace_out: Path | None
+) -> int:
+    """`verify-safety --replay CHUNK:EPISODE [--trace out.csv]`: one episode of a verification again,
+    with the same families, seed, duration and policy, and its trace per physics step."""
+    import csv
+    import io
+
+    try:
+        chunk, episode = (int(x) for x in spec.split(":"))
+    except ValueError:
+        print(
+            f"error: --replay takes CHUNK:EPISODE (as a report's failed_episodes lists), not {spec!r}", file=sys.stderr
+        )
+        return 2
+    try:
+        kind, c, trace = replay(chunk, episode, families, seed, duration_s, policy)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if trace_out:
+        buf = io.StringIO()
+        w = csv.writer(buf)
+        w.writerow(TRACE_COLUMNS)
+        w.writerows(trace)
+        atomic_write_text(trace_out, buf.getvalue())
+    col = {k: i for i, k in enumerate(TRACE_COLUMNS)}
+
+    def first(name: str) -> str:
+        hits = [row[col["t_s"]] for row in trace if row[col[name]]]
+        return f"{len(hits)} steps, first at t={hits[0]:.3f} s" if hits else "none"
+
+    print(
+        f"chunk {chunk} episode {episode}: {kind} policy, {families[chunk % len(families)]}, {len(trace)} physics steps"
+    )
+    for name in ("clearance_violation", "collision", "limit_violation", "contacts"):
+        print(f"  {name.replace('_', ' ')}: {first(name)}")
+    print(
+        f"  largest tracking error {1000 * c.max_tracking_error_m:.1f} mm (exceeded on {c.tracking_exceeded} steps); "
+        f"closest {c.min_clearance_m:+.3f} m; "
+        + (f"braked: {next(row[col['cause']] for row in trace if row[col['braking']])}" if c.brakes else "no brake")
+    )
+    if trace_out:
+        print(f"  trace: {trace_out} ({', '.join(TRACE_COLUMNS)})")
+    failures = c.clearance_violations + c.collisions + c.limit_violations + c.tracking_exceeded
     return 0 if failures == 0 else 1
 
 

@@ -154,3 +154,28 @@ def _cmdline(pid: int) -> bytes:
             return f.read()
     except OSError:
         return b""
+
+
+def test_replay_reruns_one_episode_of_a_verification_exactly_with_its_trace(tmp_path, capsys):
+    # Three episodes in one chunk, one per nominal policy: each policy's counts in the report are that
+    # one episode's, so the replay of episode 2 (ram) must give the same counts, step for step.
+    import csv
+
+    out = tmp_path / "r.json"
+    common = ["--duration-s", "0.2", "--seed", "11", "--scenarios", "liveline"]
+    assert main(["verify-safety", "--episodes", "3", *common, "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert r["failed_episodes"] == []
+    trace = tmp_path / "trace.csv"
+    assert main(["verify-safety", "--replay", "0:2", *common, "--trace", str(trace)]) == 0
+    text = capsys.readouterr().out
+    assert "chunk 0 episode 2: ram policy, liveline, 100 physics steps" in text
+    rows = list(csv.DictReader(trace.open()))
+    assert len(rows) == 100 == r["per_policy"]["ram"]["physics_steps"]
+    closest = min(float(x["min_clearance_m"]) for x in rows)
+    assert abs(closest - r["per_policy"]["ram"]["min_clearance_m"]) < 1e-12
+    braked = any(x["braking"] == "1" for x in rows[-1:])
+    assert braked == (r["per_policy"]["ram"]["brakes"] == 1)
+    assert main(["verify-safety", "--replay", "zero", *common]) == 2
+    assert main(["verify-safety", "--replay", "0:25", *common]) == 2
+    assert "CHUNK:EPISODE" in capsys.readouterr().err
