@@ -155,8 +155,9 @@ class Monitor:
         # Only rows to conductors and obstacles, the thin hazards a stop can pass through between
         # samples. The ground and the arm's own links (>= 4.6 cm radius) are left to the samples: the
         # capsule-wide bound is loose there (a tool swung at speed beside the forearm was refused for
-        # its tip's travel, though only its base passes the forearm), and the ground is a plane the
-        # samples bracket.
+        # its tip's travel, though only its base passes the forearm); nothing passes through the
+        # ground, and a swung point dips below the chord between samples only by the sagitta L^2/8R
+        # (~1.4 mm for the tool's tip 125 mm apart on a 1.4 m radius).
         swept = [k for k, r in enumerate(active) if self.rows.is_hazard_row[r]]
         row_reach = ca.DM(self.rows.row_capsules[active[swept]] @ capsule_reach_m(kinematics.capsules))
         s_swept = slack[swept, :]
