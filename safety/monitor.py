@@ -44,6 +44,8 @@ from core.smoothing import Setpoint
 from safety.constraints import ClearanceRows, rows_sx
 
 _TOL = 1e-6
+REFINE_DEPTH = 2
+"""Levels of finer sampling for a stop interval whose bound fails (each divides it by stop_samples)."""
 
 
 @dataclass(frozen=True)
@@ -164,11 +166,13 @@ class Monitor:
         between = 0.5 * (s_swept[:, :-1] + s_swept[:, 1:] - row_reach @ travel)
         # The joints' room to their position limits at every sample, in the same call.
         room = ca.fmin(qs - ca.repmat(ca.DM(Q_MIN_RAD), 1, n), ca.repmat(ca.DM(Q_MAX_RAD), 1, n) - qs)
-        lowest = (
-            ca.fmin(ca.mmin(slack), ca.mmin(between)) if swept else ca.mmin(slack) if len(active) else ca.MX(np.inf)
-        )
+        at_samples = ca.mmin(slack) if len(active) else ca.MX(np.inf)
+        inf = ca.MX(np.inf)
+        per_interval = ca.vertcat(*[ca.mmin(between[:, k]) if swept else inf for k in range(n - 1)])
         fn = ca.Function(
-            f"hs_monitor_swept_{h}h_{len(active)}r_{n}s", [qs, vs, a0, dt, tool, haz], [lowest, ca.mmin(room)]
+            f"hs_monitor_swept_{h}h_{len(active)}r_{n}s",
+            [qs, vs, a0, dt, tool, haz],
+            [at_samples, per_interval, ca.mmin(room)],
         )
         self._fn = CompiledFunction(fn)
         table = np.concatenate([scene.hazard_segments_m.reshape(-1, 6), scene.hazard_radii_m[:, None]], axis=1)
@@ -178,6 +182,8 @@ class Monitor:
         self._fractions = (np.arange(stop_samples) + 1.0) / stop_samples
         self._qs = np.zeros((n, N_JOINTS))
         self._vs = np.zeros((n, N_JOINTS))
+        self._sub_qs = np.zeros((n, N_JOINTS))  # an interval's own samples, when it is refined
+        self._sub_vs = np.zeros((n, N_JOINTS))
         # |q| <= 2 pi is the UR10 range (symmetric), so one table serves every check.
         self._limits = np.concatenate(
             [
@@ -203,6 +209,34 @@ class Monitor:
         d = self._kin.points(q_measured) - self._kin.points(q_setpoint)
         return float(np.sqrt(np.max(np.einsum("ij,ij->i", d, d))))
 
+    def _refined(self, t0: float, span: float, depth: int) -> float:
+        """The lowest slack on the stop between t0 and t0 + span, from `stop_samples` finer samples and
+        the bound between them (refined again where it fails, `depth` levels deep); < 0 refuses."""
+        at, n = self._traj.at_time, self._samples
+        step = span / n
+        for i in range(n + 1):
+            self._sub_qs[i], self._sub_vs[i], acc = at(t0 + i * step)
+            if i == 0:
+                a0 = np.asarray(acc)  # the rest of a stop is the stop from this state
+        at_samples, between, room = self._fn.call_free(
+            (0, 1, 2, 3), self._sub_qs.ravel(), self._sub_vs.ravel(), a0, step
+        )
+        lowest = float(at_samples[0])
+        if not room[0] >= 0.0:
+            return -np.inf  # a joint past its limit between the coarse samples: refused all the same
+        if not lowest >= 0.0:
+            return lowest
+        for k in range(n):
+            low = float(between[k])
+            if not low >= 0.0:
+                if depth <= 1:
+                    return low
+                low = self._refined(t0 + k * step, step, depth - 1)
+            lowest = min(lowest, low)
+            if not lowest >= 0.0:
+                return lowest
+        return lowest
+
     def check(self, sp: Setpoint, previous: Setpoint) -> MonitorResult:
         q, dq, ddq = sp.q_rad, sp.dq_rad_s, sp.ddq_rad_s2
         if not np.isfinite(q.sum() + dq.sum() + ddq.sum()):
@@ -226,12 +260,22 @@ class Monitor:
         at = self._traj.at_time
         for k, f in enumerate(self._fractions, start=1):
             self._qs[k], self._vs[k], _ = at(duration * f)
-        lowest, room = self._fn.call_free(
+        at_samples, between, room = self._fn.call_free(
             (0, 1, 2, 3), self._qs.ravel(), self._vs.ravel(), ddq, duration / self._samples
         )
         if room[0] < 0.0:
             return MonitorResult(False, "joint position limit while stopping", float("nan"), duration)
-        lowest = float(lowest[0])
+        lowest = float(at_samples[0])
         if not lowest >= 0.0:
             return MonitorResult(False, "clearance at the setpoint or along its stop", lowest, duration)
+        # An interval whose bound fails is sampled again, finer (the bound is loose where a long tool
+        # swings about its base: the tip's worst-case reach counts for the whole capsule).
+        span = duration / self._samples
+        for k in range(self._samples):
+            low = float(between[k])
+            if not low >= 0.0:
+                low = self._refined(k * span, span, REFINE_DEPTH)
+            lowest = min(lowest, low)
+            if not lowest >= 0.0:
+                return MonitorResult(False, "clearance at the setpoint or along its stop", lowest, duration)
         return MonitorResult(True, "", lowest, duration)

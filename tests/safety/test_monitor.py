@@ -130,3 +130,51 @@ def test_no_joint_in_a_stop_is_faster_than_the_bound_the_check_assumes(v, a):
     top = np.abs(v0) + a0 * a0 / (2 * DDDQ_MAX_RAD_S3 * (1 - 1e-3))
     for t in np.linspace(0.0, traj.duration, 400):
         assert np.all(np.abs(traj.at_time(t)[1]) <= top + 1e-9)
+
+
+def test_an_interval_whose_bound_fails_is_sampled_finer_and_passes_when_the_path_is_clear():
+    # The same fast swing, the conductor 8 cm to the side of the tip's path: the bound over a whole
+    # interval (the tool's full reach times the wrist's travel) cannot show it clear, the finer
+    # samples do, and the stop passes. (Without the refinement the shipped liveline policy's final
+    # approaches to its conductor were refused 505 times in three episodes, each falsely.)
+    from core.robot import DDQ_MAX_RAD_S2
+
+    dq = np.zeros(N_JOINTS)
+    dq[4] = -np.pi
+    sp = Setpoint(HOME_Q_RAD.copy(), dq, np.zeros(N_JOINTS))
+    far = Monitor(
+        KIN,
+        _scene(np.array([3.0, 3.0, 3.0])),
+        position_uncertainty_m=0.0,
+        target_conductor=0,
+        cycle_s=0.002,
+        tracking_error_m=0.03,
+    )
+    assert far.check(sp, sp).ok
+    samples, speeds, duration = far._qs.copy(), far._vs.copy(), far._traj.duration
+    tips = np.array([KIN.tip(q) for q in samples])
+    k = int(np.argmax(np.linalg.norm(np.diff(tips, axis=0), axis=1)))
+    mid = KIN.tip(0.5 * (samples[k] + samples[k + 1]))
+    along = tips[k + 1] - tips[k]
+    side = np.cross(along, [0.0, 0.0, 1.0])
+    beside = Monitor(
+        KIN,
+        _scene(mid + 0.08 * side / np.linalg.norm(side)),
+        position_uncertainty_m=0.0,
+        target_conductor=0,
+        cycle_s=0.002,
+        tracking_error_m=0.03,
+    )
+    rows, active = beside.rows, np.flatnonzero(beside.rows.active)
+    slack = np.array([rows.evaluate(q)[0][active] - rows.d_min[active] for q in samples])
+    travel = joint_travel_bound(speeds[:-1], speeds[1:], duration / 6, DDQ_MAX_RAD_S2)
+    reach = rows.row_capsules[active] @ capsule_reach_m(KIN.capsules)
+    coarse = 0.5 * (slack[:-1] + slack[1:] - travel @ reach.T)[:, rows.is_hazard_row[active]]
+    assert coarse.min() < 0.0  # the interval-wide bound alone would refuse
+    res = beside.check(sp, sp)
+    path = [
+        float(np.min(rows.evaluate(beside._traj.at_time(t)[0])[0][active] - rows.d_min[active]))
+        for t in np.linspace(0.0, beside._traj.duration, 400)
+    ]
+    assert min(path) > 0.0  # the path is in fact clear
+    assert res.ok and 0.0 <= res.min_slack_m <= min(path) + 1e-9
