@@ -62,38 +62,41 @@ def _scene(conductor_m: np.ndarray) -> SceneGeometry:
     return SceneGeometry(("A",), seg, np.array([0.01]), (), none, np.zeros(0), clearance_m=0.3)
 
 
+def _monitor(conductor_m: np.ndarray) -> Monitor:
+    return Monitor(
+        KIN,
+        _scene(conductor_m),
+        position_uncertainty_m=0.0,
+        target_conductor=0,
+        cycle_s=0.002,
+        tracking_error_m=0.03,
+    )
+
+
+def _fast_swing() -> tuple[Setpoint, Monitor, int]:
+    """The wrist swinging the tool at full speed (its stop sweeps the tip ~0.9 m), checked with the
+    conductor far away; returns the setpoint, that monitor (holding the stop's samples) and the index
+    of the widest interval between samples at the tip."""
+    dq = np.zeros(N_JOINTS)
+    dq[4] = -np.pi
+    sp = Setpoint(HOME_Q_RAD.copy(), dq, np.zeros(N_JOINTS))
+    far = _monitor(np.array([3.0, 3.0, 3.0]))
+    assert far.check(sp, sp).ok
+    tips = np.array([KIN.tip(q) for q in far._qs])
+    return sp, far, int(np.argmax(np.linalg.norm(np.diff(tips, axis=0), axis=1)))
+
+
 def test_a_stop_that_sweeps_through_a_conductor_between_its_samples_is_refused():
     # The wrist swings the tool at full speed; its stop sweeps the tip ~0.9 m. A conductor placed on
     # the tip's path halfway between two stop samples is clear of every sample (the tool may touch
     # its target, and these are 7 cm away), yet the stop passes through it: the tool would strike
     # its conductor at speed (the 10,000-episode verification found this). The check between
     # samples refuses it; with the conductor off the path the same stop passes.
-    dq = np.zeros(N_JOINTS)
-    dq[4] = -np.pi
-    sp = Setpoint(HOME_Q_RAD.copy(), dq, np.zeros(N_JOINTS))
-    far = Monitor(
-        KIN,
-        _scene(np.array([3.0, 3.0, 3.0])),
-        position_uncertainty_m=0.0,
-        target_conductor=0,
-        cycle_s=0.002,
-        tracking_error_m=0.03,
-    )
-    assert far.check(sp, sp).ok
+    sp, far, k = _fast_swing()
     samples = far._qs.copy()
-    tips = np.array([KIN.tip(q) for q in samples])
-    gaps = np.linalg.norm(np.diff(tips, axis=0), axis=1)
-    k = int(np.argmax(gaps))
-    assert gaps[k] > 0.12  # far apart: the regime in which sampling alone misses a thin conductor
-    mid = 0.5 * (samples[k] + samples[k + 1])
-    on_path = Monitor(
-        KIN,
-        _scene(KIN.tip(mid)),
-        position_uncertainty_m=0.0,
-        target_conductor=0,
-        cycle_s=0.002,
-        tracking_error_m=0.03,
-    )
+    gap = np.linalg.norm(KIN.tip(samples[k + 1]) - KIN.tip(samples[k]))
+    assert gap > 0.12  # far apart: the regime in which sampling alone misses a thin conductor
+    on_path = _monitor(KIN.tip(0.5 * (samples[k] + samples[k + 1])))
     active = np.flatnonzero(on_path.rows.active)
     sample_slack = min(float(np.min(on_path.rows.evaluate(q)[0][active] - on_path.rows.d_min[active])) for q in samples)
     assert sample_slack > 0.0  # every sample passes on its own
@@ -102,7 +105,7 @@ def test_a_stop_that_sweeps_through_a_conductor_between_its_samples_is_refused()
     assert res.min_slack_m < 0.0
     # A slow swing of the tool onto the same conductor is no strike: the wrist at 0.3 rad/s stops
     # within a few centimetres, and the check lets it through where it does not reach the conductor.
-    slow = Setpoint(HOME_Q_RAD.copy(), dq * 0.05, np.zeros(N_JOINTS))
+    slow = Setpoint(HOME_Q_RAD.copy(), sp.dq_rad_s * 0.05, np.zeros(N_JOINTS))
     assert on_path.check(slow, slow).ok
 
 
@@ -139,32 +142,11 @@ def test_an_interval_whose_bound_fails_is_sampled_finer_and_passes_when_the_path
     # approaches to its conductor were refused 505 times in three episodes, each falsely.)
     from core.robot import DDQ_MAX_RAD_S2
 
-    dq = np.zeros(N_JOINTS)
-    dq[4] = -np.pi
-    sp = Setpoint(HOME_Q_RAD.copy(), dq, np.zeros(N_JOINTS))
-    far = Monitor(
-        KIN,
-        _scene(np.array([3.0, 3.0, 3.0])),
-        position_uncertainty_m=0.0,
-        target_conductor=0,
-        cycle_s=0.002,
-        tracking_error_m=0.03,
-    )
-    assert far.check(sp, sp).ok
+    sp, far, k = _fast_swing()
     samples, speeds, duration = far._qs.copy(), far._vs.copy(), far._traj.duration
-    tips = np.array([KIN.tip(q) for q in samples])
-    k = int(np.argmax(np.linalg.norm(np.diff(tips, axis=0), axis=1)))
     mid = KIN.tip(0.5 * (samples[k] + samples[k + 1]))
-    along = tips[k + 1] - tips[k]
-    side = np.cross(along, [0.0, 0.0, 1.0])
-    beside = Monitor(
-        KIN,
-        _scene(mid + 0.08 * side / np.linalg.norm(side)),
-        position_uncertainty_m=0.0,
-        target_conductor=0,
-        cycle_s=0.002,
-        tracking_error_m=0.03,
-    )
+    side = np.cross(KIN.tip(samples[k + 1]) - KIN.tip(samples[k]), [0.0, 0.0, 1.0])
+    beside = _monitor(mid + 0.08 * side / np.linalg.norm(side))
     rows, active = beside.rows, np.flatnonzero(beside.rows.active)
     slack = np.array([rows.evaluate(q)[0][active] - rows.d_min[active] for q in samples])
     travel = joint_travel_bound(speeds[:-1], speeds[1:], duration / 6, DDQ_MAX_RAD_S2)
