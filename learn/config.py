@@ -36,6 +36,10 @@ class TrainConfig:
     joints through the jerk-limited smoother the safety layer uses. The policies shipped before this
     option were trained with the 50 ms acceleration clip alone; under the jerk limits the paper policy
     fell from 93 % to 22 % success on 60 episodes (70 % collisions). False restores that."""
+    action_delay_steps: int = 1
+    """Whole control steps between the policy's output and the drives acting on it
+    (`SimToReal.action_delay_steps`). The controller applies a policy output in the cycle it is
+    computed (a few ms), so 0 is the deployed command path; 1 (50 ms) is the task's default."""
     total_steps: int = 600_000
     """Environment steps to train for. 600k took 79 min (paper) and 86 min (liveline) with a second
     training run on the other core of this 2-core machine; eval.csv shows where a run stood at 60 min."""
@@ -162,6 +166,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         raise ConfigError(
             f"demo_bc_weight must be >= 0 and demo_batch_size >= 1 ({cfg.demo_bc_weight}, {cfg.demo_batch_size})"
         )
+    if cfg.action_delay_steps < 0:
+        raise ConfigError(f"action_delay_steps = {cfg.action_delay_steps}: must be at least 0")
     if cfg.updates_per_step <= 0:
         raise ConfigError(f"updates_per_step = {cfg.updates_per_step}: must be positive")
     if not cfg.hidden or min(cfg.hidden) < 1:

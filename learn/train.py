@@ -16,6 +16,7 @@ checkpoint. The episode in flight at the checkpoint is started afresh.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import subprocess
@@ -35,7 +36,7 @@ from learn.evaluate import run_episodes, summarize
 from learn.replay import make_replay
 from sim.episodes import FamilyEpisodes, FixedEpisode, default_scenario
 from sim.scripted import ScriptedReach
-from sim.task import Outcome, TaskConfig, make_env
+from sim.task import Outcome, SimToReal, TaskConfig, make_env
 
 
 def code_version() -> str:
@@ -145,6 +146,12 @@ class _Logs:
         self.tb.close()
 
 
+def task_config_for(cfg: TrainConfig) -> TaskConfig:
+    """The task a run trains and validates on: the default task with the run's command-path options."""
+    sim2real = dataclasses.replace(SimToReal(), action_delay_steps=cfg.action_delay_steps)
+    return TaskConfig(jerk_limited=cfg.jerk_limited, sim2real=sim2real)
+
+
 def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
     """Train and return the run folder. `progress(dict)` is called about once a second."""
     cfg = validate(apply_preset(cfg))
@@ -168,7 +175,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.torch_threads)
     rng = np.random.default_rng(cfg.seed)
-    task_config = TaskConfig(jerk_limited=cfg.jerk_limited)
+    task_config = task_config_for(cfg)
     env = make_env(episode_source_for(cfg), task_config, seed=cfg.seed)
     agent = make_agent(cfg)
     replay = make_replay(

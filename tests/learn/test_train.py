@@ -9,7 +9,8 @@ import torch
 
 from learn.checkpoint import CheckpointError, load_checkpoint
 from learn.config import ConfigError, TrainConfig, load_config_file
-from learn.train import train
+from learn.train import task_config_for, train
+from sim.task import SimToReal
 from tools.cli import main
 
 
@@ -147,6 +148,16 @@ def test_config_file_unknown_key_and_bad_values(tmp_path):
     p.write_text("gamma = 1.5\n")
     with pytest.raises(ConfigError, match="gamma"):
         load_config_file(p)
+    p.write_text("action_delay_steps = -1\n")
+    with pytest.raises(ConfigError, match="action_delay_steps"):
+        load_config_file(p)
+
+
+def test_the_action_delay_reaches_the_task():
+    assert task_config_for(TrainConfig()).sim2real.action_delay_steps == 1
+    task = task_config_for(TrainConfig(action_delay_steps=0, jerk_limited=False))
+    assert task.sim2real.action_delay_steps == 0 and not task.jerk_limited
+    assert task.sim2real.obs_noise_q_rad == SimToReal().obs_noise_q_rad  # the rest stays the default
 
 
 def test_cli_refuses_bad_input_before_training(tmp_path, capsys):
