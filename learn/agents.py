@@ -64,8 +64,9 @@ class DDPGAgent:
         target_noise_clip: float = 0.5,
         policy_delay: int = 1,
         bc_weight: float = 0.0,
+        speed_fraction: float = 1.0,
     ) -> None:
-        self.actor = Actor(obs_size, hidden)
+        self.actor = Actor(obs_size, hidden, speed_fraction=speed_fraction)
         self.critic = Critic(obs_size, hidden)
         self.critic.norm = self.actor.norm  # one set of observation statistics, shared
         self.critic2 = Critic(obs_size, hidden) if twin_critics else None
@@ -79,8 +80,10 @@ class DDPGAgent:
         if self.critic2 is not None:
             critic_params += list(self.critic2.parameters())
         self.critic_opt = _adam(critic_params, critic_lr)
-        self.gamma, self.tau, self.noise_std = gamma, tau, noise_std
-        self.target_noise, self.target_noise_clip = target_noise, target_noise_clip
+        # Actions live in the task's normalized units, |a| <= limit; the noise scales with the range.
+        self.limit = float(speed_fraction)
+        self.gamma, self.tau, self.noise_std = gamma, tau, noise_std * self.limit
+        self.target_noise, self.target_noise_clip = target_noise * self.limit, target_noise_clip * self.limit
         self.policy_delay = max(1, int(policy_delay))
         self.bc_weight = bc_weight
         self._n_updates = 0
@@ -95,7 +98,7 @@ class DDPGAgent:
         a = self.actor.normalized(_t(obs)[None])[0].numpy()
         if explore:
             a = a + rng.normal(scale=self.noise_std, size=a.shape)
-        return np.clip(a, -1.0, 1.0)
+        return np.clip(a, -self.limit, self.limit)
 
     def update(self, batch: Batch, demos: Batch | None = None) -> tuple[dict[str, float], np.ndarray]:
         """One critic step (and an actor step every `policy_delay`); the TD errors of `batch`.
@@ -111,7 +114,9 @@ class DDPGAgent:
             a_next = self.actor_target.normalized(nxt)
             if self.target_noise > 0:
                 eps = torch.randn_like(a_next) * self.target_noise
-                a_next = (a_next + eps.clamp(-self.target_noise_clip, self.target_noise_clip)).clamp(-1.0, 1.0)
+                a_next = (a_next + eps.clamp(-self.target_noise_clip, self.target_noise_clip)).clamp(
+                    -self.limit, self.limit
+                )
             q_next = self.critic_target(nxt, a_next)
             if self.critic2_target is not None:
                 q_next = torch.minimum(q_next, self.critic2_target(nxt, a_next))

@@ -40,6 +40,10 @@ class TrainConfig:
     """Whole control steps between the policy's output and the drives acting on it
     (`SimToReal.action_delay_steps`). The controller applies a policy output in the cycle it is
     computed (a few ms), so 0 is the deployed command path; 1 (50 ms) is the task's default."""
+    max_speed_fraction: float = 1.0
+    """The largest command the learned policy gives, as a fraction of every joint's speed limit (inside
+    the actor, so the export carries it; DDPG only, DQN has its own action set). Exploration noise and
+    target noise scale with it. The scripted demonstrations move at up to 0.5."""
     total_steps: int = 600_000
     """Environment steps to train for. 600k took 79 min (paper) and 86 min (liveline) with a second
     training run on the other core of this 2-core machine; eval.csv shows where a run stood at 60 min."""
@@ -166,6 +170,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         raise ConfigError(
             f"demo_bc_weight must be >= 0 and demo_batch_size >= 1 ({cfg.demo_bc_weight}, {cfg.demo_batch_size})"
         )
+    if not 0 < cfg.max_speed_fraction <= 1:
+        raise ConfigError(f"max_speed_fraction = {cfg.max_speed_fraction}: must be in (0, 1]")
     if cfg.action_delay_steps < 0:
         raise ConfigError(f"action_delay_steps = {cfg.action_delay_steps}: must be at least 0")
     if cfg.updates_per_step <= 0:

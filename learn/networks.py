@@ -52,14 +52,17 @@ def mlp(sizes: list[int], out_act: nn.Module | None = None) -> nn.Sequential:
 class Actor(nn.Module):
     """Deterministic policy. `forward` gives rad/s (the export contract); `normalized` gives [-1, 1]."""
 
-    def __init__(self, obs_size: int, hidden: tuple[int, ...], n_joints: int = 6) -> None:
+    def __init__(self, obs_size: int, hidden: tuple[int, ...], n_joints: int = 6, speed_fraction: float = 1.0) -> None:
         super().__init__()
         self.norm = ObservationNormalizer(obs_size)
         self.net = mlp([obs_size, *hidden, n_joints], nn.Tanh())
+        self.speed_fraction = float(speed_fraction)
+        """The largest command, as a fraction of every joint's speed limit (`TrainConfig.max_speed_fraction`)."""
         self.register_buffer("action_scale", torch.as_tensor(DQ_MAX_RAD_S, dtype=torch.float32))
 
     def normalized(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.net(self.norm(obs))
+        """The task's normalized action (a fraction of each joint's speed limit), |a| <= speed_fraction."""
+        return self.net(self.norm(obs)) * self.speed_fraction
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         # Clipping after scaling is a no-op for tanh, but states the contract in the graph itself.

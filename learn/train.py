@@ -72,6 +72,7 @@ def make_agent(cfg: TrainConfig, n: int = LAYOUT.size):
         target_noise=cfg.target_noise,
         policy_delay=cfg.policy_delay,
         bc_weight=cfg.demo_bc_weight,
+        speed_fraction=cfg.max_speed_fraction,
     )
 
 
@@ -232,7 +233,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
     while counters["global_step"] < cfg.total_steps:
         step = counters["global_step"]
         if demo is not None:
-            action = np.clip(demo(obs) + rng.normal(scale=cfg.exploration_noise, size=6), -1.0, 1.0)
+            noise = rng.normal(scale=cfg.exploration_noise * cfg.max_speed_fraction, size=6)
+            action = np.clip(demo(obs) + noise, -cfg.max_speed_fraction, cfg.max_speed_fraction)
         elif step < cfg.learning_starts and cfg.algo == "dqn":
             action = agent.q.actions[rng.integers(agent.n_actions)].numpy().copy()
         elif step < cfg.learning_starts:

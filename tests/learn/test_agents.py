@@ -51,6 +51,20 @@ def test_actor_output_is_rad_per_second_within_limits():
     assert torch.allclose(out.abs().max(0).values, limit, atol=1e-3)
 
 
+def test_a_speed_limited_policy_never_commands_past_its_fraction():
+    agent = DDPGAgent(10, (16,), 1e-3, 1e-3, 0.9, 0.01, noise_std=5.0, target_noise=5.0, speed_fraction=0.5)
+    with torch.no_grad():
+        for p in agent.actor.parameters():
+            p.mul_(100.0)  # saturate
+        out = agent.actor(torch.randn(100, 10) * 100)
+    limit = 0.5 * torch.as_tensor(DQ_MAX_RAD_S, dtype=torch.float32)
+    assert torch.all(out.abs() <= limit + 1e-6)  # the exported rad/s
+    assert torch.allclose(out.abs().max(0).values, limit, atol=1e-3)
+    rng = np.random.default_rng(0)
+    acts = np.array([agent.act(rng.normal(size=10) * 100, rng, explore=True) for _ in range(200)])
+    assert np.abs(acts).max() <= 0.5 and np.abs(acts).max() == 0.5  # exploration clipped to it, and reaching it
+
+
 def test_normalizer_matches_batch_statistics():
     norm = ObservationNormalizer(3)
     rng = np.random.default_rng(1)
