@@ -50,7 +50,7 @@ def mlp(sizes: list[int], out_act: nn.Module | None = None) -> nn.Sequential:
 
 
 class Actor(nn.Module):
-    """Deterministic policy. `forward` gives rad/s (the export contract); `normalized` gives [-1, 1]."""
+    """Deterministic policy. `forward` gives rad/s (the export contract); `normalized` the task's normalized action."""
 
     def __init__(self, obs_size: int, hidden: tuple[int, ...], n_joints: int = 6, speed_fraction: float = 1.0) -> None:
         super().__init__()
