@@ -116,7 +116,21 @@ def _onnx_policy(path: Path):
         r = p.infer(np.asarray(obs, np.float32))
         return r.action_rad_s / DQ_MAX_RAD_S if r.status == PolicyStatus.OK else zero
 
-    return act, p.metadata.get("hotstick.algo", "onnx")
+    training = p.metadata.get("hotstick.training_config")
+    return act, p.metadata.get("hotstick.algo", "onnx"), json.loads(training) if training else None
+
+
+def _task_of(training_config: dict | None):
+    """The task a policy was trained on (its command-path options), for its evaluation; the default
+    task for an artifact that does not say. Options a config does not name take their defaults."""
+    from learn.config import TrainConfig, from_jsonable
+    from learn.train import task_config_for
+    from sim.task import TaskConfig
+
+    if training_config is None:
+        return TaskConfig()
+    known = {k: v for k, v in training_config.items() if k in TrainConfig.__dataclass_fields__}
+    return task_config_for(from_jsonable(known))
 
 
 def eval_main(
@@ -126,6 +140,7 @@ def eval_main(
 
     from core.io import atomic_write_text
     from learn.checkpoint import CheckpointError
+    from learn.config import to_jsonable
     from learn.evaluate import markdown_table, run_episodes, summarize
     from sim.episodes import FamilyEpisodes, ListedEpisodes
     from sim.families import FAMILIES
@@ -134,10 +149,12 @@ def eval_main(
     console = Console(stderr=True)
     try:
         if Path(policy).suffix == ".onnx":
-            act, algo = _onnx_policy(policy)
+            act, algo, training = _onnx_policy(policy)
+            task = _task_of(training)
         else:
             act, cfg = load_policy(policy)
             algo = cfg.algo
+            task = _task_of(to_jsonable(cfg))
     except CheckpointError as exc:
         print(f"hotstick: {exc}", file=sys.stderr)
         return 2
@@ -153,12 +170,15 @@ def eval_main(
                 act,
                 source,
                 episodes,
-                None,
+                task,
                 seed,
                 progress=None if quiet else lambda k: status.update(f"evaluating: {k}/{episodes}"),
             )
     s = summarize(recs)
     s.update({"policy": str(policy), "scenarios": scenarios, "seed": seed, "algo": algo, "safety": safety})
+    # The command path the policy was evaluated on (its training's): the layer, when on, drives it instead.
+    s["action_delay_steps"] = None if safety else task.sim2real.action_delay_steps
+    s["jerk_limited"] = task.jerk_limited
     if json_out:  # before the table: a reader that closes stdout early (`| head`) must not lose it
         atomic_write_text(json_out, json.dumps(s, indent=1))
     print(markdown_table(s, f"{algo} on {scenarios} (seed {seed}{', safety layer on' if safety else ''})"))

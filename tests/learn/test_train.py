@@ -197,7 +197,7 @@ def test_checkpoints_are_loaded_safely_and_checked(tmp_path):
 def test_eval_command_writes_the_paper_keys(tmp_path, capsys):
     import json
 
-    out = train(_cfg(tmp_path, total_steps=250))
+    out = train(_cfg(tmp_path, total_steps=250, action_delay_steps=0))
     js = tmp_path / "e.json"
     assert (
         main(
@@ -232,6 +232,20 @@ def test_eval_command_writes_the_paper_keys(tmp_path, capsys):
     assert abs(r["success_rate"] + r["collision_rate"] + r["incomplete_rate"] - 1) < 1e-9
     assert np.isfinite(r["mean_return"])
     assert "| all |" in capsys.readouterr().out
+    assert r["action_delay_steps"] == 0 and r["jerk_limited"]  # evaluated on the task it was trained on
+
+
+def test_a_policy_is_evaluated_on_the_command_path_it_was_trained_on():
+    from learn.config import to_jsonable
+    from tools.train_cmd import _task_of
+
+    assert _task_of(None).sim2real.action_delay_steps == 1  # an artifact that does not say: the default task
+    old = to_jsonable(TrainConfig())
+    del old["action_delay_steps"]  # a config from before the option
+    assert _task_of(old).sim2real.action_delay_steps == 1
+    newer = {**to_jsonable(TrainConfig(action_delay_steps=0, jerk_limited=False)), "an_option_from_later": 3}
+    task = _task_of(newer)
+    assert task.sim2real.action_delay_steps == 0 and not task.jerk_limited
 
 
 def test_a_checkpoint_of_an_older_layout_is_evaluated_on_its_fields_and_not_trained_on(tmp_path):
