@@ -159,6 +159,7 @@ class LiveLineReach(base.Task):
         self._zone_geoms = np.array(
             [names.index(f"zone/{c.name}") for c in scenario.conductors if f"zone/{c.name}" in names], int
         )
+        self._tip_site = model.name2id("tip", "site")
         self._conductor_pos0 = model.geom_pos[self._conductor_geoms].copy()
         self._damping0 = model.dof_damping.copy()
         self._friction0 = model.dof_frictionloss.copy()
@@ -216,6 +217,7 @@ class LiveLineReach(base.Task):
             self._smoother = JerkLimitedSmoother(physics.timestep())
             self._smoother.reset(episode.q0_rad)
         self.outcome = Outcome.RUNNING
+        self._reached = False
         self._reward = 0.0
         self._prev_distance = None
         self.min_margin_m = np.inf
@@ -245,6 +247,7 @@ class LiveLineReach(base.Task):
             step = DDQ_MAX_RAD_S2 * self.config.control_timestep_s
             applied = np.clip(applied, physics.data.ctrl - step, physics.data.ctrl + step)
         physics.data.ctrl[:] = applied
+        physics.before_substep = self._watch_tip
         # The observation carries what the drives were sent, as the controller's does (its smoothed
         # setpoint velocity): with the acceleration limit that command is part of the state, and the
         # policy's own last output is not what the arm does.
@@ -253,15 +256,23 @@ class LiveLineReach(base.Task):
     def _follow_setpoint(self, physics: mujoco.Physics) -> None:
         """Before each physics step: the drives' position loop on the next jerk-limited setpoint
         (what the controller and the simulated drives do every cycle)."""
+        self._watch_tip(physics)
         k = min(self._plan_k, len(self._plan_feed) - 1)
         self._plan_k += 1
         # velocity input = setpoint velocity + gain x (setpoint - measured position)
         v = self._plan_feed[k] - DRIVE_POSITION_GAIN_PER_S * physics.data.qpos[:N_JOINTS]
         np.clip(v, -DQ_MAX_RAD_S, DQ_MAX_RAD_S, out=physics.data.ctrl)
 
+    def _watch_tip(self, physics: mujoco.Physics) -> None:
+        """Before each physics step: has the tool tip been within the success tolerance? The controller
+        checks every cycle (a few ms), so a tip that passes through the tolerance between two control
+        steps has reached the target there, as it would have on the arm."""
+        d = physics.data.site_xpos[self._tip_site] - self.episode.target_xyz
+        self._reached |= d[0] * d[0] + d[1] * d[1] + d[2] * d[2] <= self.config.success_tolerance_m**2
+
     def after_step(self, physics: mujoco.Physics) -> None:
+        physics.before_substep = None
         if self.config.jerk_limited:
-            physics.before_substep = None
             self.set_command_state(self._smoother.state.dq_rad_s, self._smoother.state.ddq_rad_s2)
         self._evaluate(physics)
 
@@ -294,7 +305,7 @@ class LiveLineReach(base.Task):
             outcome = Outcome.CLEARANCE
         elif self._contact_collision(physics):
             outcome = Outcome.COLLISION
-        elif self.tip_distance_m <= self.config.success_tolerance_m:
+        elif self.tip_distance_m <= self.config.success_tolerance_m or self._reached:
             outcome = Outcome.SUCCESS
         elif physics.data.time >= self.config.time_limit_s - 1e-9:
             outcome = Outcome.INCOMPLETE

@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -227,3 +229,31 @@ def test_random_targets_in_a_fixed_scene():
         scene, ep = src.next(rng)
         assert scene is sc
         assert ep.target_conductor in {c.name for c in sc.conductors}
+
+
+@pytest.mark.parametrize("jerk_limited", [True, False])
+def test_a_tip_passing_through_the_target_between_control_steps_reaches_it(jerk_limited):
+    # The controller checks the target every cycle; the task checks it every physics step. A target
+    # put on the tip's path mid-way through a fast control step, farther than the tolerance from where
+    # the tip is at every control step's end, is reached.
+    cfg = TaskConfig(sim2real=NO_RANDOMIZATION, success_tolerance_m=0.02, jerk_limited=jerk_limited)
+    action = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0])  # the elbow at full speed: ~9 cm per step by the tenth
+    env = make_env(FixedEpisode(default_scenario("paper"), 0), cfg, seed=0)
+    env.reset()
+    task, path = env.task, []
+    watch = task._watch_tip
+    task._watch_tip = lambda physics: (path.append(physics.data.site_xpos[task._tip_site].copy()), watch(physics))
+    ends = []
+    for _ in range(10):
+        assert env.step(action).observation["outcome"] == Outcome.RUNNING
+        ends.append(env.physics.named.data.site_xpos["tip"].copy())
+    n = len(path) // 10
+    mid = path[-n // 2]  # half-way through the last control step
+    assert min(np.linalg.norm(e - mid) for e in ends) > 0.03  # no control step ends near it
+
+    env2 = make_env(FixedEpisode(default_scenario("paper"), 0), cfg, seed=0)
+    env2.reset()
+    env2.task.episode = dataclasses.replace(env2.task.episode, target_xyz=mid)
+    outcomes = [int(env2.step(action).observation["outcome"]) for _ in range(10)]
+    assert outcomes == [Outcome.RUNNING] * 9 + [Outcome.SUCCESS]
+    assert env2.task.tip_distance_m > 0.03  # the end of the step is not where it was reached
