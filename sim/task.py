@@ -267,8 +267,9 @@ class LiveLineReach(base.Task):
         """Before each physics step: has the tool tip been within the success tolerance? The controller
         checks every cycle (a few ms), so a tip that passes through the tolerance between two control
         steps has reached the target there, as it would have on the arm."""
-        d = physics.data.site_xpos[self._tip_site] - self.episode.target_xyz
-        self._reached |= d[0] * d[0] + d[1] * d[1] + d[2] * d[2] <= self.config.success_tolerance_m**2
+        x, t = physics.data.ptr.site_xpos[self._tip_site], self.episode.target_xyz  # raw MjData: ~1 us
+        dx, dy, dz = float(x[0] - t[0]), float(x[1] - t[1]), float(x[2] - t[2])
+        self._reached |= dx * dx + dy * dy + dz * dz <= self.config.success_tolerance_m**2
 
     def after_step(self, physics: mujoco.Physics) -> None:
         physics.before_substep = None
