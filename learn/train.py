@@ -233,8 +233,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
     while counters["global_step"] < cfg.total_steps:
         step = counters["global_step"]
         if demo is not None:
-            noise = rng.normal(scale=cfg.exploration_noise * cfg.max_speed_fraction, size=6)
-            action = np.clip(demo(obs) + noise, -cfg.max_speed_fraction, cfg.max_speed_fraction)
+            # The agent's own exploration noise and action range (both scaled to its speed limit).
+            action = np.clip(demo(obs) + rng.normal(scale=agent.noise_std, size=6), -agent.limit, agent.limit)
         elif step < cfg.learning_starts and cfg.algo == "dqn":
             action = agent.q.actions[rng.integers(agent.n_actions)].numpy().copy()
         elif step < cfg.learning_starts:

@@ -211,7 +211,7 @@ class Monitor:
 
     def _refined(self, t0: float, span: float, depth: int) -> float:
         """The lowest slack on the stop between t0 and t0 + span, from `stop_samples` finer samples and
-        the bound between them (refined again where it fails, `depth` levels deep); < 0 refuses."""
+        the bound between them (refined again where it fails, `depth` more levels); < 0 refuses."""
         at, n = self._traj.at_time, self._samples
         step = span / n
         for i in range(n + 1):
@@ -221,17 +221,19 @@ class Monitor:
         at_samples, between, room = self._fn.call_free(
             (0, 1, 2, 3), self._sub_qs.ravel(), self._sub_vs.ravel(), a0, step
         )
-        lowest = float(at_samples[0])
         if not room[0] >= 0.0:
             return -np.inf  # a joint past its limit between the coarse samples: refused all the same
+        return self._scan(float(at_samples[0]), between, t0, step, depth)
+
+    def _scan(self, lowest: float, between: np.ndarray, t0: float, span: float, depth: int) -> float:
+        """`lowest` (the slack at the samples) lowered by each interval's bound, an interval whose bound
+        fails refined `depth` levels deep; returns as soon as it is below zero."""
         if not lowest >= 0.0:
             return lowest
-        for k in range(n):
+        for k in range(len(between)):
             low = float(between[k])
-            if not low >= 0.0:
-                if depth <= 1:
-                    return low
-                low = self._refined(t0 + k * step, step, depth - 1)
+            if not low >= 0.0 and depth > 0:
+                low = self._refined(t0 + k * span, span, depth - 1)
             lowest = min(lowest, low)
             if not lowest >= 0.0:
                 return lowest
@@ -265,17 +267,9 @@ class Monitor:
         )
         if room[0] < 0.0:
             return MonitorResult(False, "joint position limit while stopping", float("nan"), duration)
-        lowest = float(at_samples[0])
-        if not lowest >= 0.0:
-            return MonitorResult(False, "clearance at the setpoint or along its stop", lowest, duration)
         # An interval whose bound fails is sampled again, finer (the bound is loose where a long tool
         # swings about its base: the tip's worst-case reach counts for the whole capsule).
-        span = duration / self._samples
-        for k in range(self._samples):
-            low = float(between[k])
-            if not low >= 0.0:
-                low = self._refined(k * span, span, REFINE_DEPTH)
-            lowest = min(lowest, low)
-            if not lowest >= 0.0:
-                return MonitorResult(False, "clearance at the setpoint or along its stop", lowest, duration)
+        lowest = self._scan(float(at_samples[0]), between, 0.0, duration / self._samples, REFINE_DEPTH)
+        if not lowest >= 0.0:
+            return MonitorResult(False, "clearance at the setpoint or along its stop", lowest, duration)
         return MonitorResult(True, "", lowest, duration)

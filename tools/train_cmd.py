@@ -140,8 +140,8 @@ def eval_main(
 
     from core.io import atomic_write_text
     from learn.checkpoint import CheckpointError
-    from learn.config import to_jsonable
     from learn.evaluate import markdown_table, run_episodes, summarize
+    from learn.train import task_config_for
     from sim.episodes import FamilyEpisodes, ListedEpisodes
     from sim.families import FAMILIES
     from tools.cli import _scenario_arg
@@ -154,7 +154,7 @@ def eval_main(
         else:
             act, cfg = load_policy(policy)
             algo = cfg.algo
-            task = _task_of(to_jsonable(cfg))
+            task = task_config_for(cfg)
     except CheckpointError as exc:
         print(f"hotstick: {exc}", file=sys.stderr)
         return 2
