@@ -65,8 +65,16 @@ class DDPGAgent:
         policy_delay: int = 1,
         bc_weight: float = 0.0,
         speed_fraction: float = 1.0,
+        approach_slowdown_m: float = 0.0,
+        approach_floor: float = 0.2,
     ) -> None:
-        self.actor = Actor(obs_size, hidden, speed_fraction=speed_fraction)
+        self.actor = Actor(
+            obs_size,
+            hidden,
+            speed_fraction=speed_fraction,
+            approach_slowdown_m=approach_slowdown_m,
+            approach_floor=approach_floor,
+        )
         self.critic = Critic(obs_size, hidden)
         self.critic.norm = self.actor.norm  # one set of observation statistics, shared
         self.critic2 = Critic(obs_size, hidden) if twin_critics else None
@@ -80,10 +88,10 @@ class DDPGAgent:
         if self.critic2 is not None:
             critic_params += list(self.critic2.parameters())
         self.critic_opt = _adam(critic_params, critic_lr)
-        # Actions live in the task's normalized units, |a| <= limit; the noise scales with the range.
-        self.limit = float(speed_fraction)
-        self.gamma, self.tau, self.noise_std = gamma, tau, noise_std * self.limit
-        self.target_noise, self.target_noise_clip = target_noise * self.limit, target_noise_clip * self.limit
+        # Actions live in the task's normalized units, |a| <= the actor's cap in that state; the noise
+        # is given per unit of cap and scales with it (near the target, with the approach slowdown).
+        self.gamma, self.tau, self.noise_std = gamma, tau, noise_std
+        self.target_noise, self.target_noise_clip = target_noise, target_noise_clip
         self.policy_delay = max(1, int(policy_delay))
         self.bc_weight = bc_weight
         self._n_updates = 0
@@ -97,8 +105,14 @@ class DDPGAgent:
     def act(self, obs: np.ndarray, rng: np.random.Generator, explore: bool) -> np.ndarray:
         a = self.actor.normalized(_t(obs)[None])[0].numpy()
         if explore:
-            a = a + rng.normal(scale=self.noise_std, size=a.shape)
-        return np.clip(a, -self.limit, self.limit)
+            return self.explore(obs, a, rng)
+        return a
+
+    @torch.inference_mode()
+    def explore(self, obs: np.ndarray, action: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """`action` with Gaussian exploration noise, held to the actor's cap in the state of `obs`."""
+        cap = float(self.actor.cap(_t(obs)[None])[0, 0])
+        return np.clip(action + rng.normal(scale=self.noise_std * cap, size=action.shape), -cap, cap)
 
     def update(self, batch: Batch, demos: Batch | None = None) -> tuple[dict[str, float], np.ndarray]:
         """One critic step (and an actor step every `policy_delay`); the TD errors of `batch`.
@@ -113,10 +127,10 @@ class DDPGAgent:
         with torch.no_grad():
             a_next = self.actor_target.normalized(nxt)
             if self.target_noise > 0:
+                cap = self.actor_target.cap(nxt)
                 eps = torch.randn_like(a_next) * self.target_noise
-                a_next = (a_next + eps.clamp(-self.target_noise_clip, self.target_noise_clip)).clamp(
-                    -self.limit, self.limit
-                )
+                eps = eps.clamp(-self.target_noise_clip, self.target_noise_clip)
+                a_next = torch.maximum(torch.minimum(a_next + eps * cap, cap), -cap)
             q_next = self.critic_target(nxt, a_next)
             if self.critic2_target is not None:
                 q_next = torch.minimum(q_next, self.critic2_target(nxt, a_next))

@@ -44,6 +44,14 @@ class TrainConfig:
     """The largest command the learned policy gives, as a fraction of every joint's speed limit (inside
     the actor, so the export carries it; DDPG only, DQN has its own action set). Exploration noise and
     target noise scale with it. The scripted demonstrations move at up to 0.5."""
+    approach_slowdown_m: float = 0.0
+    """Within this distance of the target the actor's largest command shrinks linearly with the
+    distance, to `approach_floor` of `max_speed_fraction` at the target (inside the actor, so the
+    export carries it; 0 turns it off). A tool closing on an energized conductor should slow down
+    anyway, and a bang-bang actor at full speed moves the tip ~5 cm per step: it circles a 5 cm
+    tolerance instead of entering it (session 7's paper run)."""
+    approach_floor: float = 0.2
+    """The fraction of the largest command left at the target itself (with `approach_slowdown_m`)."""
     total_steps: int = 600_000
     """Environment steps to train for. 600k took 79 min (paper) and 86 min (liveline) with a second
     training run on the other core of this 2-core machine; eval.csv shows where a run stood at 60 min."""
@@ -172,6 +180,11 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         )
     if not 0 < cfg.max_speed_fraction <= 1:
         raise ConfigError(f"max_speed_fraction = {cfg.max_speed_fraction}: must be in (0, 1]")
+    if cfg.approach_slowdown_m < 0 or not 0 < cfg.approach_floor <= 1:
+        raise ConfigError(
+            "approach_slowdown_m must be >= 0 and approach_floor in (0, 1] "
+            f"({cfg.approach_slowdown_m}, {cfg.approach_floor})"
+        )
     if cfg.action_delay_steps < 0:
         raise ConfigError(f"action_delay_steps = {cfg.action_delay_steps}: must be at least 0")
     if cfg.updates_per_step <= 0:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from core.observation import SLICES
 from core.robot import DQ_MAX_RAD_S
 
 CLIP_STD = 5.0
@@ -52,17 +53,42 @@ def mlp(sizes: list[int], out_act: nn.Module | None = None) -> nn.Sequential:
 class Actor(nn.Module):
     """Deterministic policy. `forward` gives rad/s (the export contract); `normalized` the task's normalized action."""
 
-    def __init__(self, obs_size: int, hidden: tuple[int, ...], n_joints: int = 6, speed_fraction: float = 1.0) -> None:
+    def __init__(
+        self,
+        obs_size: int,
+        hidden: tuple[int, ...],
+        n_joints: int = 6,
+        speed_fraction: float = 1.0,
+        approach_slowdown_m: float = 0.0,
+        approach_floor: float = 0.2,
+    ) -> None:
         super().__init__()
         self.norm = ObservationNormalizer(obs_size)
         self.net = mlp([obs_size, *hidden, n_joints], nn.Tanh())
         self.speed_fraction = float(speed_fraction)
         """The largest command, as a fraction of every joint's speed limit (`TrainConfig.max_speed_fraction`)."""
+        self.approach_slowdown_m = float(approach_slowdown_m)
+        """Within this distance of the target the largest command shrinks (`TrainConfig.approach_slowdown_m`)."""
+        self.approach_floor = float(approach_floor)
+        tt = SLICES["tip_to_target_m"]
+        self._tip_to_target = (tt.start, tt.stop)
         self.register_buffer("action_scale", torch.as_tensor(DQ_MAX_RAD_S, dtype=torch.float32))
 
+    def cap(self, obs: torch.Tensor) -> torch.Tensor:
+        """The largest |normalized action| in each observation's state, shape (..., 1): the speed
+        fraction, less near the target with the approach slowdown. Computed from the raw observation,
+        so the export carries it and noise added outside can be held to it."""
+        full = torch.full((*obs.shape[:-1], 1), self.speed_fraction, dtype=obs.dtype)
+        if self.approach_slowdown_m <= 0:
+            return full
+        a, b = self._tip_to_target
+        d = torch.sqrt(torch.sum(obs[..., a:b] ** 2, dim=-1, keepdim=True))
+        ramp = torch.clamp(d / self.approach_slowdown_m, max=1.0)
+        return full * (self.approach_floor + (1.0 - self.approach_floor) * ramp)
+
     def normalized(self, obs: torch.Tensor) -> torch.Tensor:
-        """The task's normalized action (a fraction of each joint's speed limit), |a| <= speed_fraction."""
-        return self.net(self.norm(obs)) * self.speed_fraction
+        """The task's normalized action (a fraction of each joint's speed limit), |a| <= cap(obs)."""
+        return self.net(self.norm(obs)) * self.cap(obs)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         # Clipping after scaling is a no-op for tanh, but states the contract in the graph itself.

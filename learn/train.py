@@ -73,6 +73,8 @@ def make_agent(cfg: TrainConfig, n: int = LAYOUT.size):
         policy_delay=cfg.policy_delay,
         bc_weight=cfg.demo_bc_weight,
         speed_fraction=cfg.max_speed_fraction,
+        approach_slowdown_m=cfg.approach_slowdown_m,
+        approach_floor=cfg.approach_floor,
     )
 
 
@@ -234,7 +236,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
         step = counters["global_step"]
         if demo is not None:
             # The agent's own exploration noise and action range (both scaled to its speed limit).
-            action = np.clip(demo(obs) + rng.normal(scale=agent.noise_std, size=6), -agent.limit, agent.limit)
+            action = agent.explore(obs, demo(obs), rng)
         elif step < cfg.learning_starts and cfg.algo == "dqn":
             action = agent.q.actions[rng.integers(agent.n_actions)].numpy().copy()
         elif step < cfg.learning_starts:

@@ -65,6 +65,29 @@ def test_a_speed_limited_policy_never_commands_past_its_fraction():
     assert np.abs(acts).max() <= 0.5 and np.abs(acts).max() == 0.5  # exploration clipped to it, and reaching it
 
 
+def test_the_approach_slowdown_holds_commands_and_exploration_to_its_ramp():
+    from core.observation import LAYOUT, SLICES
+
+    agent = DDPGAgent(
+        LAYOUT.size, (16,), 1e-3, 1e-3, 0.9, 0.01, noise_std=5.0, speed_fraction=0.5, approach_slowdown_m=0.2
+    )
+    with torch.no_grad():
+        for p in agent.actor.parameters():
+            p.mul_(100.0)  # saturate
+    rng = np.random.default_rng(0)
+    limit = torch.as_tensor(DQ_MAX_RAD_S, dtype=torch.float32)
+    # Distance to the target -> the expected cap: the floor (0.2) at the target, linear to 0.5 at 0.2 m.
+    for d, cap in ((0.0, 0.1), (0.1, 0.3), (0.2, 0.5), (0.8, 0.5)):
+        obs = rng.normal(size=(100, LAYOUT.size)).astype(np.float32) * 100
+        direction = rng.normal(size=(100, 3))
+        obs[:, SLICES["tip_to_target_m"]] = d * direction / np.linalg.norm(direction, axis=1, keepdims=True)
+        with torch.no_grad():
+            out = agent.actor(torch.as_tensor(obs))
+        assert torch.allclose(out.abs().max(0).values, cap * limit, rtol=1e-3), d  # saturated, at the cap
+        acts = np.array([agent.act(o, rng, explore=True) for o in obs])
+        assert np.abs(acts).max() <= cap + 1e-6 and np.isclose(np.abs(acts).max(), cap), d
+
+
 def test_normalizer_matches_batch_statistics():
     norm = ObservationNormalizer(3)
     rng = np.random.default_rng(1)
