@@ -264,7 +264,14 @@ class CanMaster:
         self._closed = True
         if self._hb_task is not None:
             self._hb_task.stop()
-        self.network.disconnect()
+        try:
+            self.network.disconnect()
+        except can.CanOperationError:
+            # After bus-off the notifier's receive thread meets the dead interface; canopen re-raises
+            # that at disconnect (or not, depending on which thread got there first). The fault is
+            # already on record (`bus_off`); closing must still release the logger and the tap.
+            if not self.bus_off:
+                raise
         if self._tap_notifier is not None:
             self._tap_notifier.stop()
             self._tap.shutdown()

@@ -23,6 +23,7 @@ from core.robot import DQ_MAX_RAD_S, N_JOINTS, RobotDescription
 from core.scenario import Episode, Scenario
 from core.scene import SceneGeometry
 from deploy.can_master import CanMaster
+from deploy.gc_quiet import frozen_heap
 from deploy.onnx_policy import OnnxPolicy, PolicyStatus
 from safety.filter import FilterStatus, SafetyConfig
 from safety.layer import SafetyLayer
@@ -158,6 +159,11 @@ class Controller:
 
     def run(self, duration_s: float, fault_hook=None) -> None:
         """Enable, then run cycles until the duration, the target, or a completed stop."""
+        # A full garbage collection of the start-up heap takes 60-160 ms (deploy/gc_quiet.py).
+        with frozen_heap():
+            self._run(duration_s, fault_hook)
+
+    def _run(self, duration_s: float, fault_hook) -> None:
         self.state = ControllerState.ENABLING
         self._t_next = time.perf_counter()
         self.master.start()

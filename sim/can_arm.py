@@ -205,6 +205,9 @@ class SimulatedArm:
         self.consumer_timeout_s = consumer_timeout_ms / 1000.0
         self._last_controller_heartbeat: float | None = None
         self.cycles = 0
+        self.speed_trace: list[tuple[float, float]] = []
+        """(physics time s, fastest joint's |velocity| rad/s) at the end of every cycle: when the arm
+        came to rest after a fault, on the physics rather than on the controller's setpoints."""
         for d in self.drives:
             d.node.nmt.start_heartbeat(heartbeat_ms)
         self._closed = False
@@ -277,6 +280,7 @@ class SimulatedArm:
             self.physics.step()
             self._count()
         self.cycles += 1
+        self.speed_trace.append((float(data.time), float(np.abs(data.qvel[:N_JOINTS]).max())))
         q, dq = data.qpos[:N_JOINTS], data.qvel[:N_JOINTS]
         for d in self.drives:
             j = d.joint

@@ -324,8 +324,10 @@ class Hil:
     """Run every episode the scenario file lists (instead of --episodes)."""
     duration_s: float = 10.0
     """Per episode (an episode also ends at the target or at a completed stop)."""
-    cycle_hz: float = 250.0
-    """Control cycle. 500 Hz would need ~124 % of a 1 Mbit/s bus with 19 protected frames a cycle."""
+    cycle_hz: float = 100.0
+    """Control cycle. 500 Hz would need ~124 % of a 1 Mbit/s bus with 19 protected frames a cycle;
+    250 Hz fits the bus (63 %) but misses 1.9 % of its deadlines in realtime on this 2-core machine,
+    100 Hz none (docs/hil.md)."""
     mode: Literal["lockstep", "realtime"] = "lockstep"
     """lockstep: each SYNC advances the physics one cycle (reproducible, as fast as the machine goes);
     realtime: the physics runs on the wall clock and the controller on a fixed-rate schedule."""
@@ -383,6 +385,54 @@ class Hil:
 
 
 @dataclass
+class HilFaults:
+    """Every fault kind once, injected while the policy moves the arm (lockstep HIL): detection and
+    reaction times, the fault catalogue of docs/hil.md."""
+
+    policy: Path | None = None
+    """The ONNX policy that drives (default: the shipped liveline policy)."""
+    out: Path = Path("runs/hil/faults")
+    scenario: str = "liveline"
+    episode: int = 0
+    cycle_hz: float = 100.0
+    """Control cycle, as `hotstick hil`."""
+    at_s: float = 0.6
+    """When each fault is injected (the shipped policy is then near its fastest on the default scene)."""
+    duration_s: float = 3.0
+    """Simulated seconds per run at most."""
+    kinds: tuple[str, ...] = ()
+    """Fault kinds to run (default: all of tools/faults.py's)."""
+
+    def run(self) -> int:
+        from deploy.onnx_policy import PolicyLoadError
+        from tools.fault_catalogue import catalogue
+        from tools.faults import KINDS
+        from tools.shipped import shipped_policy
+
+        kinds = self.kinds or KINDS
+        unknown = [k for k in kinds if k not in KINDS]
+        if unknown:
+            return _err(f"unknown fault kind '{unknown[0]}': one of {', '.join(KINDS)}")
+        sc = _scenario_arg(self.scenario)
+        if not 0 <= self.episode < len(sc.episodes):
+            return _err(f"episode {self.episode} does not exist: scenario '{sc.name}' lists {len(sc.episodes)}")
+
+        def progress(done: int, total: int, row: dict) -> None:
+            ok = "handled" if row["handled"] and row["invariants_ok"] else "NOT HANDLED"
+            print(f"  {done}/{total} {row['kind']}: {row['cause'] or 'no stop'} ({ok})", file=sys.stderr, flush=True)
+
+        try:
+            policy = self.policy or shipped_policy("liveline")
+            r = catalogue(
+                sc, self.episode, policy, self.out, self.cycle_hz, self.at_s, self.duration_s, kinds, progress
+            )
+        except (PolicyLoadError, FileNotFoundError, ValueError, RuntimeError) as exc:
+            return _err(str(exc))
+        print((self.out / "report.md").read_text())
+        return 0 if r["all_handled"] else 1
+
+
+@dataclass
 class Demo:
     """The main job on the embedded default: the shipped liveline policy on the default scenario
     through the HIL harness (virtual CAN, six CiA 402 drives), rendered."""
@@ -396,8 +446,8 @@ class Demo:
     """An ONNX policy to run instead of the shipped liveline one."""
     duration_s: float = 10.0
     """Simulated seconds per episode at most."""
-    cycle_hz: float = 250.0
-    """Control cycle rate (docs/hil.md: 250 Hz keeps the bus below 70 % at 1 Mbit/s)."""
+    cycle_hz: float = 100.0
+    """Control cycle rate (docs/hil.md: the rate that meets its deadlines in realtime on this machine)."""
     seed: int = 0
 
     def run(self) -> int:
@@ -439,6 +489,7 @@ Command = (
     | Annotated[Export, tyro.conf.subcommand("export")]
     | Annotated[VerifySafety, tyro.conf.subcommand("verify-safety")]
     | Annotated[Hil, tyro.conf.subcommand("hil")]
+    | Annotated[HilFaults, tyro.conf.subcommand("hil-faults")]
     | Annotated[Render, tyro.conf.subcommand("render")]
     | Annotated[Scenarios, tyro.conf.subcommand("scenarios")]
     | Annotated[Bench, tyro.conf.subcommand("bench")]

@@ -100,6 +100,8 @@ class Injector:
     def __init__(self, plan: list[Fault], arm) -> None:
         self.plan, self.arm = plan, arm
         self.injected: list[tuple[Fault, int]] = []
+        self.injected_at_s: list[float] = []
+        """The arm's physics time at each injection."""
         self._pending: PolicyResult | None = None
 
     def __call__(self, ctl, fb):
@@ -108,12 +110,12 @@ class Injector:
         for f in self.plan:
             if f.kind == "overrun" and f.cycle <= ctl.cycle < f.cycle + f.cycles:
                 if ctl.cycle == f.cycle:
-                    self.injected.append((f, ctl.cycle))
+                    self._record(f, ctl.cycle)
                 time.sleep(2 * ctl.cycle_s)  # this cycle's work takes two periods
                 continue
             if ctl.cycle != f.cycle:
                 continue
-            self.injected.append((f, ctl.cycle))
+            self._record(f, ctl.cycle)
             if f.kind == "corrupt_feedback":
                 cob = FEEDBACK_BASE + f.node
                 frame = bytearray(protect(pack_feedback(0x0637, 0), 3, cob))
@@ -153,6 +155,33 @@ class Injector:
             elif f.kind == "target_in_clearance":
                 ctl.episode = dataclasses.replace(ctl.episode, target_xyz=_inside_clearance(ctl))
         return fb, override
+
+    def _record(self, f: Fault, cycle: int) -> None:
+        self.injected.append((f, cycle))
+        self.injected_at_s.append(float(self.arm.physics.data.time))
+
+    def outcomes(self, rest_rad_s: float = 1e-2) -> list[dict]:
+        """Per injected fault: when (cycle, physics time), how fast the arm was moving then, and how
+        long until it came to rest and stayed there (None: not at rest by the end of the run)."""
+        trace = np.array(self.arm.speed_trace) if self.arm.speed_trace else np.zeros((0, 2))
+        out = []
+        for (f, cycle), t in zip(self.injected, self.injected_at_s, strict=True):
+            before = trace[trace[:, 0] <= t + 1e-9]
+            rest_s = None
+            if len(trace) and trace[-1, 1] < rest_rad_s:
+                moving = trace[(trace[:, 0] > t + 1e-9) & (trace[:, 1] >= rest_rad_s)]
+                # At rest from the first cycle after the last one that still moved.
+                rest_s = float(trace[trace[:, 0] > moving[-1, 0]][0, 0] - t) if len(moving) else 0.0
+            out.append(
+                {
+                    "kind": f.kind,
+                    "cycle": cycle,
+                    "t_s": t,
+                    "speed_at_fault_rad_s": float(before[-1, 1]) if len(before) else 0.0,
+                    "rest_after_s": rest_s,
+                }
+            )
+        return out
 
 
 def _inside_clearance(ctl) -> np.ndarray:

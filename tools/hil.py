@@ -30,6 +30,7 @@ from core.io import atomic_write_bytes, atomic_write_text
 from core.scenario import Scenario
 from deploy.can_master import CanMaster, frame_bits_worst_case
 from deploy.controller import Controller, ControllerState
+from deploy.gc_quiet import frozen_heap
 from deploy.onnx_policy import OnnxPolicy
 from deploy.scheduling import realtime_priority
 from sim.can_arm import SimulatedArm
@@ -98,7 +99,7 @@ def _arm_process(conn, scenario: dict, k: int, port: int, cycle_s: float, rt_pri
                 mode="realtime",
                 bus_options={"port": port},
             )
-            with arm:
+            with arm, frozen_heap():  # the drives' clock must not wait out a full collection either
                 arm.set_target_conductor(ep.target_conductor)
                 conn.send("ready")
                 conn.recv()  # the controller's run is over
@@ -237,6 +238,7 @@ def run_episode(
         "emcy": master.emcy,
         "done": ctl.state in (ControllerState.DONE, ControllerState.FAULT),
         "faults_injected": [] if injector is None else [f.kind for f, _ in injector.injected],
+        "faults": [] if injector is None else injector.outcomes(),
         "arm_process": arm_process,
         "scheduling": {"controller": scheduling, "arm": arm_scheduling},
     }

@@ -146,3 +146,24 @@ def test_controller_silence_quick_stops_every_drive_with_an_emcy(rig):
     time.sleep(0.05)
     assert 0x8130 in emcy
     assert all(0x8130 in d.counters.emcy for d in arm.drives)
+
+
+def test_a_joint_that_cannot_follow_faults_at_the_following_window_and_holds(rig):
+    # A joint that falls behind its setpoints (blocked by a contact, or asked for more than it can do)
+    # must not chase them at full speed once free: past 0x6065 the drive faults and holds instead.
+    arm, master = rig
+    q0 = _operational(master)
+    _enable(master, q0)
+    drive = arm.drives[1]
+    assert 0.1 < drive.following_window_rad < 0.2  # a few degrees, above normal tracking lag
+    speed = 2.0 * 2.0944  # twice the shoulder-lift joint's limit, in rad/s
+    worst_lag, fb = 0.0, None
+    for k in range(1, 151):
+        target = q0[2] + rad_to_counts(speed * arm.cycle_s * k)
+        fb = master.cycle({i: (cia402.ENABLE_OPERATION, target if i == 2 else q0[i]) for i in NODE_IDS})
+        if cia402.state_of(fb[2][0]) == cia402.State.OPERATION_ENABLED:
+            worst_lag = max(worst_lag, counts_to_rad(target - fb[2][1]))
+    assert cia402.state_of(fb[2][0]) == cia402.State.FAULT
+    assert 0x8611 in drive.counters.emcy
+    assert worst_lag <= drive.following_window_rad + speed * arm.cycle_s
+    assert abs(arm.physics.data.qvel[1]) < 1e-2  # at rest, not chasing the setpoint

@@ -57,7 +57,12 @@ def test_hil_runs_the_whole_path_and_writes_the_report(tmp_path, small_policy):
         assert key in r, key
     assert code == (0 if r["invariants_ok"] else 1)
     assert r["invariants_ok"]
-    assert 0.3 < r["bus_load"] < 0.8  # 19 protected frames a cycle at 250 Hz on 1 Mbit/s
+    # 6 commands, SYNC and 12 feedback frames a cycle at the default 100 Hz, plus 7 heartbeats (docs/hil.md).
+    from deploy.can_master import frame_bits_worst_case
+
+    per_cycle = 18 * frame_bits_worst_case(8) + frame_bits_worst_case(0)
+    expected = (per_cycle / r["cycle_s"] + 7 * frame_bits_worst_case(1) / 0.05) / 1e6
+    assert r["cycle_s"] == 0.01 and abs(r["bus_load"] - expected) < 0.03, (r["bus_load"], expected)
     log = (out / "bus-0.log").read_text().splitlines()
     assert log and all(line.startswith("(") for line in log)  # candump format
     assert any(" 080#" in line for line in log) and any(" 181#" in line for line in log)
@@ -82,7 +87,7 @@ def test_realtime_mode_runs_on_the_wall_clock(tmp_path, small_policy, arm_proces
     cobs = {line.split()[2].split("#")[0] for line in (out / "bus-0.log").read_text().splitlines()}
     assert {"080", "201", "181"} <= cobs, sorted(cobs)[:20]
     cycles = r["per_episode"][0]["cycles"]
-    assert 0 < cycles <= 250
+    assert 0 < cycles <= 1.0 / r["cycle_s"]
     tel = np.load(out / "telemetry-0.npz")
     assert np.all(np.diff(tel["wall_s"]) > 0)  # one cycle start per period, in order
     assert set(r["period_jitter_us"]) == {"p50", "p99", "max"}
