@@ -298,6 +298,18 @@ class SimulatedArm:
             with self._lock:
                 self.step()
 
+    def settle(self, max_s: float = 1.0, rest_rad_s: float = 1e-2) -> bool:
+        """Lockstep, after the controller's run: let the drives' own clock run (each holding its last
+        target, a faulted one braking) until every joint is below `rest_rad_s`, at most `max_s`. The
+        controller is done once its setpoints are at rest; a joint whose drive faulted may still be
+        slowing then. Counting goes on meanwhile. Returns whether the arm came to rest."""
+        for _ in range(round(max_s / self.cycle_s)):
+            if np.abs(self.physics.data.qvel[:N_JOINTS]).max() < rest_rad_s:
+                return True
+            with self._lock:
+                self.step()
+        return bool(np.abs(self.physics.data.qvel[:N_JOINTS]).max() < rest_rad_s)
+
     def _count(self) -> None:
         data = self.physics.data
         q, dq = data.qpos[:N_JOINTS], data.qvel[:N_JOINTS]

@@ -70,7 +70,9 @@ def catalogue(
                 "emcy": [f"0x{code:04X}" for _, code in ep["emcy"]],
                 "min_clearance_m": r["min_clearance_m"],
                 "invariants_ok": r["invariants_ok"],
-                "handled": r["faults_handled"] == 1,
+                # A target inside the clearance needs no stop, only the clearance kept: the layer
+                # may hold the arm short of it without ever braking.
+                "handled": r["faults_handled"] == 1 or (kind == "target_in_clearance" and r["invariants_ok"]),
             }
         )
         if progress is not None:

@@ -203,6 +203,8 @@ def run_episode(
                     ):
                         time.sleep(0.005)
                     arm.advance(1.0)
+                if mode == "lockstep":
+                    arm.settle(1.0)
                 frames = master.sent_frames[n0:]
         stats = _arm_stats(arm)
         arm_scheduling = scheduling  # one process: the arm's threads share the controller's

@@ -167,3 +167,17 @@ def test_a_joint_that_cannot_follow_faults_at_the_following_window_and_holds(rig
     assert 0x8611 in drive.counters.emcy
     assert worst_lag <= drive.following_window_rad + speed * arm.cycle_s
     assert abs(arm.physics.data.qvel[1]) < 1e-2  # at rest, not chasing the setpoint
+
+
+def test_settle_runs_the_drives_clock_until_a_faulted_joint_has_stopped(rig):
+    arm, master = rig
+    q0 = _operational(master)
+    _enable(master, q0)
+    for k in range(1, 101):  # the wrist 3 joint up to ~1.5 rad/s
+        target = q0[6] + rad_to_counts(0.5 * 1.5 * (k / 100) ** 2 * 100 * arm.cycle_s)
+        master.cycle({i: (cia402.ENABLE_OPERATION, target if i == 6 else q0[i]) for i in NODE_IDS})
+    assert abs(arm.physics.data.qvel[5]) > 0.5
+    arm.drives[5].fault(0x8611)
+    steps = arm.physics_steps
+    assert arm.settle(1.0)
+    assert arm.physics_steps > steps and np.abs(arm.physics.data.qvel[:6]).max() < 1e-2
