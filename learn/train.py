@@ -235,7 +235,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
     while counters["global_step"] < cfg.total_steps:
         step = counters["global_step"]
         if demo is not None:
-            # The agent's own exploration noise and action range (both scaled to its speed limit).
+            # The agent's own exploration noise, held to the actor's cap in this state (speed limit, approach slowdown).
             action = agent.explore(obs, demo(obs), rng)
         elif step < cfg.learning_starts and cfg.algo == "dqn":
             action = agent.q.actions[rng.integers(agent.n_actions)].numpy().copy()

@@ -326,7 +326,7 @@ class Hil:
     """Per episode (an episode also ends at the target or at a completed stop)."""
     cycle_hz: float = 100.0
     """Control cycle. 500 Hz would need ~124 % of a 1 Mbit/s bus with 19 protected frames a cycle;
-    250 Hz fits the bus (63 %) but misses 1.9 % of its deadlines in realtime on this 2-core machine,
+    250 Hz fits the bus (63 %) but missed 1.9-7.5 % of its deadlines in realtime on this 2-core machine,
     100 Hz none (docs/hil.md)."""
     mode: Literal["lockstep", "realtime"] = "lockstep"
     """lockstep: each SYNC advances the physics one cycle (reproducible, as fast as the machine goes);
