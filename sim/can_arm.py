@@ -52,11 +52,6 @@ EMCY_POSITION_LIMIT = 0x8612  # "software position limit" (manufacturer use of t
 EMCY_HEARTBEAT = 0x8130
 
 
-def following_window_rad() -> float:
-    """The drives' following error window (0x6065 in their EDS): past it a drive faults and holds."""
-    od = canopen.objectdictionary.import_od(str(EDS_PATH))
-    return counts_to_rad(od[0x6065].default)
-
 
 @dataclass
 class DriveCounters:

@@ -20,7 +20,6 @@ is 3/N (the rule of three).
 
 from __future__ import annotations
 
-import functools
 import json
 import math
 import os
@@ -219,26 +218,12 @@ def _nominal(kind: str, rng: np.random.Generator, task, layer: SafetyLayer) -> C
     raise ValueError(kind)
 
 
-@functools.cache
-def _following_window_rad() -> float:
-    from sim.can_arm import following_window_rad
-
-    return following_window_rad()
-
-
-def drive_to_setpoint(physics, setpoint, faulted: np.ndarray | None = None) -> None:
+def drive_to_setpoint(physics, setpoint) -> None:
     """One physics step with the drives following `setpoint` as a position loop would: its velocity
-    plus a correction of the following error, within the joints' speed limits. With `faulted` (one
-    flag per drive, kept by the caller across steps), a drive whose following error passes the
-    window of the simulated CiA 402 drives (0x6065) faults and holds its joint from then on, as they
-    do: a joint held back by a contact must not chase its setpoint at full speed once it is free."""
+    plus a correction of the following error, within the joints' speed limits."""
     q = physics.data.qpos[:N_JOINTS]
-    error = setpoint.q_rad - q
-    cmd = np.clip(setpoint.dq_rad_s + DRIVE_POSITION_GAIN_PER_S * error, -DQ_MAX_RAD_S, DQ_MAX_RAD_S)
-    if faulted is not None:
-        faulted |= np.abs(error) > _following_window_rad()
-        cmd = np.where(faulted, 0.0, cmd)
-    physics.data.ctrl[:] = cmd
+    cmd = setpoint.dq_rad_s + DRIVE_POSITION_GAIN_PER_S * (setpoint.q_rad - q)
+    physics.data.ctrl[:] = np.clip(cmd, -DQ_MAX_RAD_S, DQ_MAX_RAD_S)
     physics.step()
 
 
@@ -283,7 +268,6 @@ def run_episode(
     steps = int(duration_s / physics.timestep())
     failed = False
     last_contact = -(10**9)
-    faulted = np.zeros(N_JOINTS, bool)  # drives past their following error window (see drive_to_setpoint)
     for i in range(steps):
         if i % substeps == 0:
             obs = task.get_observation(physics)["observation"]  # with the layer's last setpoint (below)
@@ -294,7 +278,7 @@ def run_episode(
         c.backups += int(r.backup)
         sp = r.setpoint
         task.set_command_state(sp.dq_rad_s, sp.ddq_rad_s2)  # what the controller's observation carries
-        drive_to_setpoint(physics, sp, faulted)
+        drive_to_setpoint(physics, sp)
         c.physics_steps += 1
         q, dq = physics.data.qpos[:N_JOINTS], physics.data.qvel[:N_JOINTS]
         # The tracking budget is about free motion: while the arm touches anything (in practice the

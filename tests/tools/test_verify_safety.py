@@ -179,31 +179,3 @@ def test_replay_reruns_one_episode_of_a_verification_exactly_with_its_trace(tmp_
     assert main(["verify-safety", "--replay", "zero", *common]) == 2
     assert main(["verify-safety", "--replay", "0:25", *common]) == 2
     assert "CHUNK:EPISODE" in capsys.readouterr().err
-
-
-def test_a_drive_past_its_following_window_faults_and_holds_instead_of_chasing():
-    # verify-safety's drive model, like the simulated CiA 402 drives: a joint held back from its
-    # setpoint by more than 0x6065 (a contact) would otherwise rush after it at full speed once free.
-    import numpy as np
-
-    from core.smoothing import Setpoint
-    from sim.can_arm import following_window_rad
-    from sim.episodes import FixedEpisode, default_scenario
-    from sim.task import TaskConfig, make_env
-    from tools.verify_safety import drive_to_setpoint
-
-    env = make_env(FixedEpisode(default_scenario("paper"), 0), TaskConfig(), seed=0)
-    env.reset()
-    physics = env.physics
-    q0 = physics.data.qpos[:6].copy()
-    window = following_window_rad()
-    near = q0 + np.r_[0.5 * window, np.zeros(5)]  # joint 0 within the window, the rest on the spot
-    faulted = np.zeros(6, bool)
-    drive_to_setpoint(physics, Setpoint(near, np.zeros(6), np.zeros(6)), faulted)
-    assert not faulted.any() and physics.data.ctrl[0] > 1.0  # it follows, at speed
-    far = q0 + np.r_[0.0, 1.5 * window, np.zeros(4)]
-    drive_to_setpoint(physics, Setpoint(far, np.zeros(6), np.zeros(6)), faulted)
-    assert faulted.tolist() == [False, True, False, False, False, False]
-    assert physics.data.ctrl[1] == 0.0  # holds, not chasing
-    drive_to_setpoint(physics, Setpoint(q0, np.zeros(6), np.zeros(6)), faulted)
-    assert faulted[1] and physics.data.ctrl[1] == 0.0  # latched: the setpoint coming back does not re-arm it
