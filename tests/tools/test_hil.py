@@ -73,13 +73,14 @@ def test_hil_runs_the_whole_path_and_writes_the_report(tmp_path, small_policy):
 
 
 @pytest.mark.parametrize("arm_process", ["off", "on"])
-def test_realtime_mode_runs_on_the_wall_clock(tmp_path, small_policy, arm_process):
+def test_realtime_mode_runs_on_the_wall_clock(tmp_path, small_policy, arm_process, capsys):
     # The physics on its own clock (a thread here, or a process of its own on the udp_multicast bus),
     # the controller on a fixed-rate schedule: the report carries the realtime figures (no wall-clock
     # time is asserted: shared machines are noisy).
     out = tmp_path / "rt"
     args = ["hil", "--policy", str(small_policy), "--scenario", "paper", "--duration-s", "1.0"]
     code = main([*args, "--mode", "realtime", "--arm-process", arm_process, "--out", str(out)])
+    assert (out / "report.json").exists(), capsys.readouterr().err  # the harness's own error, if any
     r = json.loads((out / "report.json").read_text())
     assert code == 0 and r["invariants_ok"] and r["mode"] == "realtime"
     assert r["arm_process"] == (arm_process == "on") and r["per_episode"][0]["physics_steps"] > 0
