@@ -52,7 +52,6 @@ EMCY_POSITION_LIMIT = 0x8612  # "software position limit" (manufacturer use of t
 EMCY_HEARTBEAT = 0x8130
 
 
-
 @dataclass
 class DriveCounters:
     frames_ok: int = 0
