@@ -155,8 +155,13 @@ class CanMaster:
 
     # -- start-up ------------------------------------------------------------------------------
     def start(self, timeout_s: float = 2.0) -> None:
-        """NMT, identity and mode checks, heartbeats, NMT start. Raises StartupError naming the node."""
+        """NMT, identity and mode checks, heartbeats, NMT start. Raises StartupError naming the node.
+        `timeout_s`: how long one SDO request may go unanswered (two tries of half each). canopen's own
+        0.3 s is short for a drive that is still starting or a busy machine: in a fresh-clone test run
+        (two test workers and the arm's own process on two cores) node 1's first answer came too late."""
         for i, node in self.nodes.items():
+            node.sdo.RESPONSE_TIMEOUT = timeout_s / 2
+            node.sdo.MAX_RETRIES = 1
             try:
                 device = node.sdo[0x1000].raw
                 product = node.sdo[0x1018][2].raw
