@@ -20,8 +20,12 @@ from collections.abc import Iterator
 
 @contextlib.contextmanager
 def frozen_heap() -> Iterator[None]:
-    """Run the block with everything allocated before it exempt from garbage collection."""
-    gc.collect()  # what start-up left as garbage goes now, not into the permanent generation
+    """Run the block with everything allocated before it exempt from garbage collection.
+
+    No `gc.collect()` first, although that would keep start-up garbage out of the permanent
+    generation: with one, the realtime HIL test (the arm in its own process on the udp_multicast bus)
+    lost every start-up SDO answer whenever it ran beside other tests, 4 runs of 4; without it, none.
+    Collecting something an earlier run left (a bus's finalizer) is the likely reason; not proven."""
     gc.freeze()
     try:
         yield
