@@ -78,10 +78,7 @@ def test_realtime_mode_runs_on_the_wall_clock(tmp_path, small_policy, arm_proces
     # the controller on a fixed-rate schedule: the report carries the realtime figures (no wall-clock
     # time is asserted: shared machines are noisy).
     out = tmp_path / "rt"
-    # 250 Hz, not the 100 Hz default: at 100 Hz the arm's own process left node 1's start-up SDO
-    # requests unanswered (2 s) whenever this ran beside the learn tests on two cores, and passed alone;
-    # the cause is not found yet (session 8 note on issue 6). Realtime at 100 Hz is measured in docs/hil.md.
-    args = ["hil", "--policy", str(small_policy), "--scenario", "paper", "--duration-s", "1.0", "--cycle-hz", "250"]
+    args = ["hil", "--policy", str(small_policy), "--scenario", "paper", "--duration-s", "1.0"]
     code = main([*args, "--mode", "realtime", "--arm-process", arm_process, "--out", str(out)])
     assert (out / "report.json").exists(), capsys.readouterr().err  # the harness's own error, if any
     r = json.loads((out / "report.json").read_text())
