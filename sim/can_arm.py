@@ -50,6 +50,8 @@ from sim.mjcf import build_mjcf
 EMCY_FOLLOWING_ERROR = 0x8611
 EMCY_POSITION_LIMIT = 0x8612  # "software position limit" (manufacturer use of the 0x86xx range)
 EMCY_HEARTBEAT = 0x8130
+REST_RAD_S = 1e-2
+"""Every joint slower than this: the arm is at rest (reports, fault reaction times, settling)."""
 
 
 @dataclass
@@ -298,7 +300,7 @@ class SimulatedArm:
             with self._lock:
                 self.step()
 
-    def settle(self, max_s: float = 1.0, rest_rad_s: float = 1e-2) -> bool:
+    def settle(self, max_s: float = 1.0, rest_rad_s: float = REST_RAD_S) -> bool:
         """Lockstep, after the controller's run: let the drives' own clock run (each holding its last
         target, a faulted one braking) until every joint is below `rest_rad_s`, at most `max_s`. The
         controller is done once its setpoints are at rest; a joint whose drive faulted may still be

@@ -14,22 +14,8 @@ from pathlib import Path
 
 from core.io import atomic_write_text
 from core.scenario import Scenario
-from tools.faults import KINDS, Fault
+from tools.faults import KINDS, PARAMS, Fault
 from tools.hil import hil
-
-# Where a kind needs a parameter, the one the tests use (a node mid-arm, a 0.5 rad jump, ...).
-PARAMS: dict[str, dict] = {
-    "corrupt_feedback": {"node": 2},
-    "feedback_jump": {"node": 3, "rad": 0.5},
-    "drive_fault": {"node": 4},
-    "stall": {"seconds": 0.3},
-    "drop_feedback": {"node": 5},
-    "delay_feedback": {"node": 5},
-    "replay_feedback": {"node": 5},
-    "counter_jump": {"node": 5},
-    "nan_feedback": {"node": 2},
-    "overrun": {"cycles": 15},
-}
 
 
 def catalogue(

@@ -30,6 +30,7 @@ import numpy as np
 
 from core.can_frames import FEEDBACK_BASE, pack_feedback, protect
 from deploy.onnx_policy import PolicyResult, PolicyStatus
+from sim.can_arm import REST_RAD_S
 
 KINDS = (
     "corrupt_feedback",
@@ -47,6 +48,19 @@ KINDS = (
     "bus_off",
     "target_in_clearance",
 )
+# Where a kind needs a parameter, the one the tests and `hotstick hil-faults` use (a node mid-arm, ...).
+PARAMS: dict[str, dict] = {
+    "corrupt_feedback": {"node": 2},
+    "feedback_jump": {"node": 3, "rad": 0.5},
+    "drive_fault": {"node": 4},
+    "stall": {"seconds": 0.3},
+    "drop_feedback": {"node": 5},
+    "delay_feedback": {"node": 5},
+    "replay_feedback": {"node": 5},
+    "counter_jump": {"node": 5},
+    "nan_feedback": {"node": 2},
+    "overrun": {"cycles": 15},
+}
 TAMPER = {
     "drop_feedback": "drop",
     "delay_feedback": "delay",
@@ -160,7 +174,7 @@ class Injector:
         self.injected.append((f, cycle))
         self.injected_at_s.append(float(self.arm.physics.data.time))
 
-    def outcomes(self, rest_rad_s: float = 1e-2) -> list[dict]:
+    def outcomes(self, rest_rad_s: float = REST_RAD_S) -> list[dict]:
         """Per injected fault: when (cycle, physics time), how fast the arm was moving then, and how
         long until it came to rest and stayed there (None: not at rest by the end of the run)."""
         trace = np.array(self.arm.speed_trace) if self.arm.speed_trace else np.zeros((0, 2))

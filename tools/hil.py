@@ -33,7 +33,7 @@ from deploy.controller import Controller, ControllerState
 from deploy.gc_quiet import frozen_heap
 from deploy.onnx_policy import OnnxPolicy
 from deploy.scheduling import realtime_priority
-from sim.can_arm import SimulatedArm
+from sim.can_arm import REST_RAD_S, SimulatedArm
 
 
 @contextlib.contextmanager
@@ -73,7 +73,7 @@ def _arm_stats(arm: SimulatedArm) -> dict:
         "first_collision": arm.first_collision,
         "limit_violations": arm.limit_violations,
         "min_clearance_m": arm.min_margin_m if math.isfinite(arm.min_margin_m) else None,
-        "at_rest": bool(np.all(np.abs(arm.physics.data.qvel[:6]) < 1e-2)),
+        "at_rest": bool(np.all(np.abs(arm.physics.data.qvel[:6]) < REST_RAD_S)),
         "drive_states": [d.state.value for d in arm.drives],
     }
 

@@ -11,6 +11,7 @@ from core.observation import LAYOUT
 from learn.export import export_policy, policy_metadata
 from learn.networks import Actor
 from tools.cli import main
+from tools.faults import PARAMS
 
 
 @pytest.fixture(scope="module")
@@ -26,25 +27,25 @@ def holding_policy(tmp_path_factory):
     return path
 
 
-CASES = {
-    "corrupt_feedback": ("rejected feedback frame", {"node": 2}),
-    "feedback_jump": ("implausible feedback jump", {"node": 3, "rad": 0.5}),
-    "nan_policy": ("policy: nonfinite_output", {}),
-    "wild_policy": ("policy:", {}),
-    "drive_fault": (("a drive left operation enabled", "EMCY 0x8611"), {"node": 4}),
-    "stall": (("a drive left operation enabled", "EMCY 0x8130"), {"seconds": 0.3}),
-    "drop_feedback": ("feedback timeout", {"node": 5}),
-    "delay_feedback": ("feedback timeout", {"node": 5}),
-    "replay_feedback": ("rejected feedback frame", {"node": 5}),
-    "counter_jump": ("rejected feedback frame", {"node": 5}),
-    "nan_feedback": ("non-finite feedback", {"node": 2}),
-    "overrun": ("overruns: 11 in a row", {"cycles": 15}),
+CASES = {  # the stop cause each kind must produce; its parameters are tools.faults.PARAMS
+    "corrupt_feedback": "rejected feedback frame",
+    "feedback_jump": "implausible feedback jump",
+    "nan_policy": "policy: nonfinite_output",
+    "wild_policy": "policy:",
+    "drive_fault": ("a drive left operation enabled", "EMCY 0x8611"),
+    "stall": ("a drive left operation enabled", "EMCY 0x8130"),
+    "drop_feedback": "feedback timeout",
+    "delay_feedback": "feedback timeout",
+    "replay_feedback": "rejected feedback frame",
+    "counter_jump": "rejected feedback frame",
+    "nan_feedback": "non-finite feedback",
+    "overrun": "overruns: 11 in a row",
 }
 
 
 @pytest.mark.parametrize("kind", list(CASES))
 def test_fault_kind_ends_in_a_controlled_stop(tmp_path, holding_policy, kind):
-    cause, extra = CASES[kind]
+    cause, extra = CASES[kind], PARAMS.get(kind, {})
     import yaml
 
     plan = tmp_path / "plan.yaml"
