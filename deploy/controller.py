@@ -106,6 +106,7 @@ class Controller:
         self._t_next = 0.0
         self._overrun_run = 0
         self._feedback_wait_s = feedback_timeout_s
+        self._sync_sent_s = 0.0
         self.scenario, self.episode, self.policy, self.master = scenario, episode, policy, master
         self.cycle_s = cycle_s
         self.kin = Kinematics(RobotDescription(tool=scenario.tool))
@@ -130,6 +131,7 @@ class Controller:
 
     def _cycle_io(self, q_cmd, controlword):
         self.master.send_commands(q_cmd, controlword)
+        self._sync_sent_s = time.monotonic()
         self.master.sync()
         if self.mode == "realtime":
             self._wait_for_next_cycle()
@@ -218,11 +220,11 @@ class Controller:
             q = fb.q_rad if np.all(np.isfinite(fb.q_rad)) else setpoint_q
             dq = fb.dq_rad_s if np.all(np.isfinite(fb.dq_rad_s)) else np.zeros(N_JOINTS)
             if age is not None:
-                # Latency compensation: the drives sampled this feedback up to a cycle (their clock
-                # is not ours) before now; the arm has moved on by dq x age since. Without it, the
-                # age reads as lag behind the setpoint and the tracking check brakes a healthy arm.
-                # Bounded by the stale-feedback limit above; lockstep feedback is fresh by design.
-                q = q + dq * np.clip(np.nan_to_num(age), 0.0, stale_s)
+                # The drives answer each SYNC with the state at the end of the cycle it began, i.e.
+                # now. A drive whose answer to the last SYNC has not arrived yet (a late cycle) is
+                # a cycle behind: advanced by dq x period, or its lag reads as a tracking error.
+                behind = fb.stamp_s < self._sync_sent_s
+                q = q + dq * self.cycle_s * behind
             obs, clear = self.builder.build(q, dq, self.episode.target_xyz, self.tc, last_cmd, last_acc)
             tp = time.perf_counter()
             if self.state == ControllerState.RUNNING and self.cycle % self.policy_every == 0:

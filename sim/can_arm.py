@@ -6,8 +6,10 @@ The cyclic frames are the protected 8-byte frames of `core.can_frames`, checked 
 alive counter): a frame that fails is counted and never used. Drives run the CiA 402 state machine
 of `core.cia402` in cyclic synchronous position mode: while operation is enabled, a position loop
 (feed-forward of the setpoint's rate plus a proportional correction) drives the joint's velocity
-servo in MuJoCo. In lockstep mode one SYNC advances the physics by one cycle; then every drive sends
-its feedback frames.
+servo in MuJoCo. Each SYNC advances the physics by one cycle toward the targets received before it
+(synchronous RPDOs), then every drive sends its feedback frames: the state at the end of the cycle
+the SYNC began. In lockstep that is all; in realtime the drives also have their own clock, which
+runs the cycle when no SYNC comes within `SYNC_GRACE` periods (a late or silent controller).
 
 Faults: following error beyond 0x6065 and a joint at its position limit put the drive in FAULT with
 an EMCY; missing controller heartbeats for longer than 0x1016 make every drive quick-stop (abort
@@ -52,6 +54,8 @@ EMCY_POSITION_LIMIT = 0x8612  # "software position limit" (manufacturer use of t
 EMCY_HEARTBEAT = 0x8130
 REST_RAD_S = 1e-2
 """Every joint slower than this: the arm is at rest (reports, fault reaction times, settling)."""
+SYNC_GRACE = 1.5
+"""Realtime: periods the drives wait for a SYNC before their own clock starts the cycle."""
 
 
 @dataclass
@@ -70,6 +74,8 @@ class Drive:
         self.state = cia402.State.SWITCH_ON_DISABLED
         self.rx = E2EReceiver(COMMAND_BASE + node.id)
         self.target_counts: int | None = None
+        self.pending: tuple[int, int] | None = None
+        """The last valid command frame's (controlword, target), until the next SYNC latches it."""
         self.prev_target_counts: int | None = None
         self.counters = DriveCounters()
         self.error_code = 0
@@ -79,7 +85,7 @@ class Drive:
         self.quick_stop_decel = counts_to_rad(od[0x6085].default)  # rad/s^2
         self.limit_flag = False
 
-    def on_command(self, data: bytes, q_rad: float) -> None:
+    def on_command(self, data: bytes) -> None:
         got = self.rx.check(bytes(data))
         if got.error in (FrameError.CRC, FrameError.LENGTH, FrameError.REPEATED, FrameError.WRONG_SEQUENCE):
             self.counters.frames_rejected += 1
@@ -87,7 +93,14 @@ class Drive:
         if got.error == FrameError.LOST:
             self.counters.frames_lost += got.lost
         self.counters.frames_ok += 1
-        controlword, target = unpack_command(got.payload)
+        self.pending = unpack_command(got.payload)
+
+    def latch(self, q_rad: float) -> None:
+        """At SYNC: the last command received takes effect (a synchronous RPDO, transmission type 1);
+        a command that no SYNC follows never does."""
+        if self.pending is None:
+            return
+        (controlword, target), self.pending = self.pending, None
         before = self.state
         self.state = cia402.next_state(self.state, controlword)
         if self.state == cia402.State.OPERATION_ENABLED:
@@ -161,7 +174,15 @@ class SimulatedArm:
         self._tamper: dict[int, list] = {}
         self._held: tuple[int, bytes] | None = None
         self.late_cycles = 0
-        """Realtime: physics cycles that started more than one cycle after their time."""
+        """Realtime: free-running physics cycles that started more than one cycle after their time."""
+        self.synced_cycles = 0
+        """Realtime: cycles started by a SYNC (the rest free-ran on the drives' own clock)."""
+        self.free_cycles = 0
+        """Realtime: cycles the drives' own clock started in a gap of the SYNC stream (counted when
+        the next SYNC arrives: the free-running before the first and after the last are not)."""
+        self._gap_cycles = 0
+        self._last_step_s = time.perf_counter()
+        self._free_running = True
         self.physics = mujoco.Physics.from_xml_string(build_mjcf(scenario))
         self.substeps = round(cycle_s / self.physics.timestep())
         if self.substeps < 1 or abs(self.substeps * self.physics.timestep() - cycle_s) > 1e-9:
@@ -219,25 +240,33 @@ class SimulatedArm:
         self._watchdog.start()
         self._clock: threading.Thread | None = None
         if mode == "realtime":
-            # The physics runs on the wall clock, one cycle every cycle_s, whatever the controller
-            # does; SYNC then only marks when the drives take the latest targets (they always do).
+            # The physics runs on the wall clock. Synchronous PDOs (transmission type 1 in the EDS):
+            # each SYNC starts a drive cycle with the targets received before it, so the drives'
+            # cycle is locked to the controller's; when no SYNC comes, their own clock runs it.
+            self._last_step_s = time.perf_counter()
             self._clock = threading.Thread(target=self._run_clock, name="drive-clock", daemon=True)
             self._clock.start()
 
     def _run_clock(self) -> None:
-        t_next = time.perf_counter()
+        """Realtime: the drives' own clock. A cycle is due one period after the last (SYNC_GRACE
+        periods after a SYNC-started one, so a SYNC that is merely late still starts its cycle); a
+        drive without SYNC keeps cycling, holding its last target, as its heartbeat consumer and
+        quick stop need."""
         while not self._closed:
-            t_next += self.cycle_s
-            delay = t_next - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
-            elif -delay > self.cycle_s:
-                self.late_cycles += 1
-                t_next = time.perf_counter()  # do not try to catch up a backlog
             with self._lock:
                 if self._closed:
                     return
-                self.step()
+                due = self._last_step_s + self.cycle_s * (1.0 if self._free_running else SYNC_GRACE)
+                now = time.perf_counter()
+                if now >= due:
+                    if now - due > self.cycle_s:
+                        self.late_cycles += 1
+                        due = now  # do not try to catch up a backlog
+                    self.step()
+                    self._last_step_s, self._free_running = due, True
+                    self._gap_cycles += 1
+                    continue
+            time.sleep(min(due - now, self.cycle_s / 4))
 
     def _watch(self) -> None:
         while not self._closed:
@@ -254,15 +283,22 @@ class SimulatedArm:
         if d.node.nmt.state != "OPERATIONAL":
             return  # PDOs are only processed in OPERATIONAL
         with self._lock:
-            d.on_command(bytes(data), float(self.physics.data.qpos[d.joint]))
+            d.on_command(bytes(data))
 
     def _on_controller_heartbeat(self, cob_id: int, data: bytearray, timestamp: float) -> None:
         self._last_controller_heartbeat = time.monotonic()
 
     def _on_sync(self, cob_id: int, data: bytearray, timestamp: float) -> None:
-        if self.mode == "lockstep":
-            with self._lock:
-                self.step()
+        with self._lock:
+            for d in self.drives:
+                d.latch(float(self.physics.data.qpos[d.joint]))
+            self.step()
+            if self.mode == "realtime":
+                self._last_step_s, self._free_running = time.perf_counter(), False
+                if self.synced_cycles:
+                    self.free_cycles += self._gap_cycles
+                self._gap_cycles = 0
+                self.synced_cycles += 1
 
     # -- one cycle -------------------------------------------------------------------------------
     def step(self) -> None:

@@ -67,6 +67,7 @@ def _arm_stats(arm: SimulatedArm) -> dict:
     """What the report needs from the physics side (counted every physics step)."""
     return {
         "late_physics_cycles": arm.late_cycles,
+        "free_physics_cycles": arm.free_cycles,
         "physics_steps": arm.physics_steps,
         "clearance_violations": arm.clearance_violations,
         "collisions": arm.collisions,
@@ -360,6 +361,8 @@ def hil(
         "cycles": int(compute.size),
         "period_jitter_us": _jitter(runs, cycle_s) if mode == "realtime" else None,
         "late_physics_cycles": sum(r["late_physics_cycles"] for r in runs),
+        # Realtime: drive cycles their own clock started because no SYNC came within the grace.
+        "free_physics_cycles": sum(r["free_physics_cycles"] for r in runs),
         "bus_load": load,
         "rejected_frames": sum(r["rejected_frames"] for r in runs),
         "per_episode": [{k: v for k, v in r.items() if k not in ("compute_us", "period_us")} for r in runs],

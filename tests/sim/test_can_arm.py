@@ -181,3 +181,35 @@ def test_settle_runs_the_drives_clock_until_a_faulted_joint_has_stopped(rig):
     steps = arm.physics_steps
     assert arm.settle(1.0)
     assert arm.physics_steps > steps and np.abs(arm.physics.data.qvel[:6]).max() < 1e-2
+
+
+def test_realtime_drives_run_one_cycle_per_sync_and_their_own_clock_without_it(request):
+    # Synchronous RPDOs (EDS 0x1400 sub 2 = 1): a SYNC starts the drives' cycle with the targets
+    # received before it, whatever the phase of their own clock; without SYNC that clock runs on.
+    channel = f"test-{request.node.name}"
+    period = 0.05
+    with SimulatedArm(SC, SC.episodes[0].q0_rad, channel=channel, cycle_s=period, mode="realtime") as arm:
+        master = Master(channel)
+        try:
+            q0 = _operational(master)
+            _enable(master, q0)
+            c0, s0 = arm.cycles, arm.synced_cycles
+            target = q0[6]
+            for _ in range(60):  # SYNCs far faster than the drives' own period
+                target += rad_to_counts(0.002)
+                fb = master.cycle({i: (cia402.ENABLE_OPERATION, target if i == 6 else q0[i]) for i in NODE_IDS})
+            # One cycle per SYNC (the old drive clock ran one per period, whatever the SYNCs did).
+            assert arm.synced_cycles - s0 == 60 and arm.cycles - c0 >= 60
+            assert abs(counts_to_rad(fb[6][1] - target)) < 0.01
+            # A command no SYNC follows: the drives' clock goes on, holding the last latched target.
+            before, free, held = arm.cycles, arm.free_cycles, float(arm.physics.data.qpos[5])
+            master.command(6, cia402.ENABLE_OPERATION, target + rad_to_counts(0.2))
+            time.sleep(8 * period)  # the controller falls silent: no SYNC
+            assert arm.cycles > before
+            assert abs(float(arm.physics.data.qpos[5]) - held) < 1e-3
+            fb = master.cycle({})
+            assert counts_to_rad(fb[6][1] - target) > 0.01  # the SYNC latched it
+            # The silent cycles are counted as free once the SYNC stream resumes (not the SYNC's own).
+            assert 1 <= arm.free_cycles - free <= arm.cycles - before - 1
+        finally:
+            master.close()
