@@ -122,8 +122,12 @@ class SafetyLayer:
                 self.brake(f"tracking error {1000 * lag:.0f} mm (budget {1000 * budget:.0f} mm)")
             elif lag > self.cfg.tracking_yield_fraction * budget:
                 # Yield: the next setpoint starts from a position pulled back toward the arm. It is
-                # filtered, smoothed and checked by the monitor like any other.
-                keep = self.cfg.tracking_yield_fraction * budget / lag
+                # filtered, smoothed and checked by the monitor like any other. It is pulled back by
+                # the cycle's own advance too (at 100 Hz a pressing tool's setpoint moves 3-6 mm a
+                # cycle, the whole band between yield and brake), so a held arm stays at the yield lag.
+                ahead = previous.q_rad + previous.dq_rad_s * self.cfg.cycle_s
+                advance = self.monitor.tracking_error(ahead, previous.q_rad)
+                keep = max(0.0, self.cfg.tracking_yield_fraction * budget - advance) / lag
                 q = np.asarray(q_measured, float)
                 previous = Setpoint(q + keep * (previous.q_rad - q), previous.dq_rad_s, previous.ddq_rad_s2)
                 self.smoother.state = previous

@@ -171,24 +171,23 @@ def test_smoother_reaches_the_target_velocity_within_limits():
     np.testing.assert_allclose(prev.dq_rad_s, 0.0, atol=1e-9)
 
 
-def test_a_held_arm_makes_the_setpoint_yield_instead_of_braking():
+@pytest.mark.parametrize(("cycle_s", "push_rad_s"), [(0.002, 0.2), (0.002, 2.0), (0.01, 2.0)])
+def test_a_held_arm_makes_the_setpoint_yield_instead_of_braking(cycle_s, push_rad_s):
     # The arm held where it is (the tool on a conductor nearer than surveyed): the setpoints yield to
-    # it and stay within the brake threshold, so the layer keeps running at a bounded lag.
-    lay = SafetyLayer(
-        KIN, SCENE, position_uncertainty_m=SC.position_uncertainty_m, target_conductor=TC, config=TEST_CFG
-    )
+    # it and stay within the brake threshold, so the layer keeps running at a bounded lag. At 100 Hz
+    # a cycle's advance at full speed (~14 mm here) is more than the band between the yield and the brake.
+    cfg = SafetyConfig(time_limit_s=1.0, cycle_s=cycle_s)
+    lay = SafetyLayer(KIN, SCENE, position_uncertainty_m=SC.position_uncertainty_m, target_conductor=TC, config=cfg)
     held = HOME_Q_RAD.copy()
     lay.rearm(held)
-    cfg = lay.cfg
     worst = 0.0
-    for _ in range(300):
-        r = lay.step(np.array([0.2, 0, 0, 0, 0, 0]), held, np.zeros(6))
+    for _ in range(round(0.6 / cycle_s)):
+        r = lay.step(np.array([push_rad_s, 0, 0, 0, 0, 0]), held, np.zeros(6))
         worst = max(worst, lay.monitor.tracking_error(held, r.setpoint.q_rad))
     assert not lay.braking, lay.cause
-    assert lay.yields > 100
-    assert (
-        cfg.tracking_yield_fraction * cfg.tracking_error_m < worst < cfg.tracking_brake_fraction * cfg.tracking_error_m
-    )
+    assert lay.yields > 0.2 / cycle_s
+    yield_m, brake_m = (f * cfg.tracking_error_m for f in (cfg.tracking_yield_fraction, cfg.tracking_brake_fraction))
+    assert 0.5 * yield_m < worst < brake_m
     # A jump past the brake threshold (a push, a drive not following) still brakes.
     lay.step(np.zeros(6), held - np.array([0.05, 0, 0, 0, 0, 0]), np.zeros(6))
     assert lay.braking and "tracking error" in lay.cause
