@@ -199,13 +199,23 @@ class Eval:
     """Also write the report as JSON."""
     safety: Literal["off", "on"] = "off"
     """on: the safety layer runs at the physics rate between the policy and the drives."""
+    episode: int | None = None
+    """Only this listed episode, every time (the single-target setting of `train --mode single`); with a
+    family name, of the family's default scene."""
     quiet: bool = False
 
     def run(self) -> int:
         from tools.train_cmd import eval_main
 
         return eval_main(
-            self.policy, self.scenarios, self.episodes, self.seed, self.json, self.quiet, safety=self.safety == "on"
+            self.policy,
+            self.scenarios,
+            self.episodes,
+            self.seed,
+            self.json,
+            self.quiet,
+            safety=self.safety == "on",
+            episode=self.episode,
         )
 
 

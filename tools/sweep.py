@@ -41,6 +41,10 @@ def _run_all(jobs: list[tuple[list[str], Path]], parallel: int, label: str) -> l
     return codes
 
 
+def _eval_name(family: str, mode: str, episodes: int) -> str:
+    return f"eval-{family}{'-single' if mode == 'single' else ''}-{episodes}.json"
+
+
 def _mean_std(values: list[float]) -> str:
     a = np.asarray(values, float)
     return f"{a.mean():.2f} ± {a.std():.2f}" if a.size else "n/a"
@@ -92,7 +96,7 @@ def sweep(
     eval_jobs = []
     for algo_runs in runs.values():
         for run in algo_runs:
-            js = run / f"eval-{family}-{eval_episodes}.json"
+            js = run / _eval_name(family, mode, eval_episodes)
             if not js.exists():
                 eval_jobs.append(
                     (
@@ -109,6 +113,8 @@ def sweep(
                             "--json",
                             str(js),
                             "--quiet",
+                            # Single-target runs are judged on their own target (train's FixedEpisode).
+                            *(["--episode", "0"] if mode == "single" else []),
                         ],
                         out / f"{run.name}.eval.log",
                     )
@@ -125,13 +131,14 @@ def sweep(
         "algos": {},
     }
     lines = [
-        f"## {family}, {mode} targets: {len(seeds)} seeds, {eval_episodes} evaluation episodes (seed {eval_seed})",
+        f"## {family}, {mode} targets: {len(seeds)} seeds, {eval_episodes} evaluation episodes (seed {eval_seed}"
+        + (", on the training target)" if mode == "single" else ")"),
         "",
         "| algorithm | success % | collision % | incomplete % | mean return | episodes to converge |",
         "|---|---|---|---|---|---|",
     ]
     for algo, algo_runs in runs.items():
-        evals = [json.loads((r / f"eval-{family}-{eval_episodes}.json").read_text()) for r in algo_runs]
+        evals = [json.loads((r / _eval_name(family, mode, eval_episodes)).read_text()) for r in algo_runs]
         conv = [episodes_to_converge(read_progress(r)["success"]) for r in algo_runs]
         entry = {k: [e[k] for e in evals] for k in ("success_rate", "collision_rate", "incomplete_rate", "mean_return")}
         entry["per_region"] = {

@@ -134,7 +134,14 @@ def _task_of(training_config: dict | None):
 
 
 def eval_main(
-    policy: Path, scenarios: str, episodes: int, seed: int, json_out: Path | None, quiet: bool, safety: bool = False
+    policy: Path,
+    scenarios: str,
+    episodes: int,
+    seed: int,
+    json_out: Path | None,
+    quiet: bool,
+    safety: bool = False,
+    episode: int | None = None,
 ) -> int:
     from rich.console import Console
 
@@ -142,7 +149,7 @@ def eval_main(
     from learn.checkpoint import CheckpointError
     from learn.evaluate import markdown_table, run_episodes, summarize
     from learn.train import task_config_for
-    from sim.episodes import FamilyEpisodes, ListedEpisodes
+    from sim.episodes import FamilyEpisodes, FixedEpisode, ListedEpisodes, default_scenario
     from sim.families import FAMILIES
     from tools.cli import _scenario_arg
 
@@ -158,7 +165,16 @@ def eval_main(
     except CheckpointError as exc:
         print(f"hotstick: {exc}", file=sys.stderr)
         return 2
-    source = FamilyEpisodes(scenarios) if scenarios in FAMILIES else ListedEpisodes(_scenario_arg(scenarios))
+    if episode is not None:
+        # One listed episode, every time (the single-target setting; a family name means its default scene).
+        scenario = default_scenario(scenarios) if scenarios in FAMILIES else _scenario_arg(scenarios)
+        try:
+            source = FixedEpisode(scenario, episode)
+        except ValueError as exc:
+            print(f"hotstick: {exc}", file=sys.stderr)
+            return 2
+    else:
+        source = FamilyEpisodes(scenarios) if scenarios in FAMILIES else ListedEpisodes(_scenario_arg(scenarios))
     if safety:
         from core.robot import DQ_MAX_RAD_S
         from tools.verify_safety import safe_evaluate
@@ -176,6 +192,7 @@ def eval_main(
             )
     s = summarize(recs)
     s.update({"policy": str(policy), "scenarios": scenarios, "seed": seed, "algo": algo, "safety": safety})
+    s["episode"] = episode
     # The command path the policy was evaluated on (its training's): the layer, when on, drives it instead.
     s["action_delay_steps"] = None if safety else task.sim2real.action_delay_steps
     s["jerk_limited"] = task.jerk_limited

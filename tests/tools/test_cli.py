@@ -88,3 +88,16 @@ def test_eval_takes_an_onnx_artifact_with_the_safety_layer_on(tmp_path):
     assert abs(r["success_rate"] + r["collision_rate"] + r["incomplete_rate"] - 1.0) < 1e-9
     # The task's reward, summed over the control steps the layer drove (it read 0.00 before).
     assert np.isfinite(r["mean_return"]) and r["mean_return"] != 0.0
+
+
+def test_eval_of_one_episode_runs_only_that_target_and_refuses_a_missing_one(tmp_path, capsys):
+    from tools.shipped import shipped_policy
+
+    out = tmp_path / "single.json"
+    args = ["eval", "--policy", str(shipped_policy("paper")), "--scenarios", "paper", "--episodes", "3", "--quiet"]
+    assert main([*args, "--episode", "0", "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert r["episode"] == 0 and r["episodes"] == 3
+    assert sorted(v["episodes"] for v in r["per_region"].values()) == [0, 0, 3]  # one target, one region
+    assert main([*args, "--episode", "99"]) == 2
+    assert "episode = 99" in capsys.readouterr().err

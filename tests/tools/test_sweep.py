@@ -28,3 +28,12 @@ def test_a_tiny_sweep_trains_evaluates_and_tabulates(tmp_path):
     assert (out / "reward.png").stat().st_size > 5000 and (out / "success.png").exists()
     # Resumable: a second call finds every run done and only rebuilds the tables.
     assert main(args) == 0
+
+
+def test_a_single_target_sweep_is_evaluated_on_its_training_target(tmp_path):
+    out = tmp_path / "sweep"
+    args = ["sweep", "--out", str(out), "--algos", "ddpg", "--seeds", "1", "--mode", "single"]
+    assert main([*args, "--total-steps", "300", "--eval-episodes", "2"]) == 0
+    ev = json.loads((out / "paper-single-ddpg-s1" / "eval-paper-single-2.json").read_text())
+    assert ev["episode"] == 0 and ev["episodes"] == 2
+    assert "on the training target" in (out / "sweep.md").read_text()
