@@ -134,19 +134,29 @@ class CanMaster:
             self.fb.statusword[i - 1] = sw
             self.fb.q_rad[i - 1] = counts_to_rad(pos)
             self.fb.stamp_s[i - 1] = time.monotonic()
-            self._fresh.add(i)
-            if len(self._fresh) == N_JOINTS:
-                self._cycle_event.set()
+            self._arrived((i, 0))
 
     def _on_velocity(self, cob: int, data: bytearray, ts: float) -> None:
         i = cob - VELOCITY_BASE
         c = self._rxv[i].check(bytes(data))
         self.sent_frames.append((cob, len(data)))
-        if c.error in (FrameError.OK, FrameError.LOST):
+        with self._lock:
+            if c.error in (FrameError.CRC, FrameError.LENGTH, FrameError.REPEATED, FrameError.WRONG_SEQUENCE):
+                self.fb.rejected += 1
+                return
+            self.fb.lost += c.lost
             v, err = unpack_velocity(c.payload)
-            with self._lock:
-                self.fb.dq_rad_s[i - 1] = counts_to_rad(v)
-                self.fb.error_code[i - 1] = err
+            self.fb.dq_rad_s[i - 1] = counts_to_rad(v)
+            self.fb.error_code[i - 1] = err
+            self._arrived((i, 1))
+
+    def _arrived(self, frame: tuple[int, int]) -> None:
+        """A cycle's feedback is complete with both frames of every drive: the velocity frame follows
+        the position frame, and a cycle taken on the last position frame alone read the last joint's
+        previous velocity whenever its frame was still on its way (lockstep runs differed under load)."""
+        self._fresh.add(frame)
+        if len(self._fresh) == 2 * N_JOINTS:
+            self._cycle_event.set()
 
     def _on_emcy(self, cob: int, data: bytearray, ts: float) -> None:
         code = int.from_bytes(bytes(data[:2]), "little")
