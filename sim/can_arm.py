@@ -243,7 +243,7 @@ class SimulatedArm:
             # The physics runs on the wall clock. Synchronous PDOs (transmission type 1 in the EDS):
             # each SYNC starts a drive cycle with the targets received before it, so the drives'
             # cycle is locked to the controller's; when no SYNC comes, their own clock runs it.
-            self._last_step_s = time.perf_counter()
+            self._last_step_s = time.perf_counter()  # the build above takes a while: the clock starts now
             self._clock = threading.Thread(target=self._run_clock, name="drive-clock", daemon=True)
             self._clock.start()
 
