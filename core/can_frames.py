@@ -84,6 +84,11 @@ class Checked:
     counter: int
     lost: int = 0
 
+    @property
+    def usable(self) -> bool:
+        """The payload is current (frames lost before it are counted in `lost`); else it is refused."""
+        return self.error in (FrameError.OK, FrameError.LOST)
+
 
 def protect(payload: bytes, counter: int, data_id: int) -> bytes:
     """6 payload bytes -> 8 bytes with the counter and the CRC."""

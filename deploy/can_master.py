@@ -30,8 +30,8 @@ from core.can_frames import (
     NODE_IDS,
     SYNC_COB,
     VELOCITY_BASE,
+    Checked,
     E2EReceiver,
-    FrameError,
     counts_to_rad,
     pack_command,
     protect,
@@ -126,10 +126,8 @@ class CanMaster:
         c = self._rx[i].check(bytes(data))
         self.sent_frames.append((cob, len(data)))
         with self._lock:
-            if c.error in (FrameError.CRC, FrameError.LENGTH, FrameError.REPEATED, FrameError.WRONG_SEQUENCE):
-                self.fb.rejected += 1
+            if not self._accept(c):
                 return
-            self.fb.lost += c.lost
             sw, pos = unpack_feedback(c.payload)
             self.fb.statusword[i - 1] = sw
             self.fb.q_rad[i - 1] = counts_to_rad(pos)
@@ -141,14 +139,20 @@ class CanMaster:
         c = self._rxv[i].check(bytes(data))
         self.sent_frames.append((cob, len(data)))
         with self._lock:
-            if c.error in (FrameError.CRC, FrameError.LENGTH, FrameError.REPEATED, FrameError.WRONG_SEQUENCE):
-                self.fb.rejected += 1
+            if not self._accept(c):
                 return
-            self.fb.lost += c.lost
             v, err = unpack_velocity(c.payload)
             self.fb.dq_rad_s[i - 1] = counts_to_rad(v)
             self.fb.error_code[i - 1] = err
             self._arrived((i, 1))
+
+    def _accept(self, c: Checked) -> bool:
+        """Count a checked frame (under the lock): refused, or used with the frames lost before it."""
+        if not c.usable:
+            self.fb.rejected += 1
+            return False
+        self.fb.lost += c.lost
+        return True
 
     def _arrived(self, frame: tuple[int, int]) -> None:
         """A cycle's feedback is complete with both frames of every drive: the velocity frame follows

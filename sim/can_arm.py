@@ -87,7 +87,7 @@ class Drive:
 
     def on_command(self, data: bytes) -> None:
         got = self.rx.check(bytes(data))
-        if got.error in (FrameError.CRC, FrameError.LENGTH, FrameError.REPEATED, FrameError.WRONG_SEQUENCE):
+        if not got.usable:
             self.counters.frames_rejected += 1
             return
         if got.error == FrameError.LOST:
