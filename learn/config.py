@@ -36,25 +36,28 @@ class TrainConfig:
     joints through the jerk-limited smoother the safety layer uses. The policies shipped before this
     option were trained with the 50 ms acceleration clip alone; under the jerk limits the paper policy
     fell from 93 % to 22 % success on 60 episodes (70 % collisions). False restores that."""
-    action_delay_steps: int = 1
+    action_delay_steps: int = 0
     """Whole control steps between the policy's output and the drives acting on it
     (`SimToReal.action_delay_steps`). The controller applies a policy output in the cycle it is
-    computed (a few ms), so 0 is the deployed command path; 1 (50 ms) is the task's default."""
-    max_speed_fraction: float = 1.0
+    computed (a few ms), so 0 (the default since session 10) is the deployed command path; 1 (50 ms)
+    is the task's own default and made the state non-Markov for a latency the arm does not have."""
+    max_speed_fraction: float = 0.5
     """The largest command the learned policy gives, as a fraction of every joint's speed limit (inside
     the actor, so the export carries it; DDPG only, DQN has its own action set). Exploration noise and
-    target noise scale with it. The scripted demonstrations move at up to 0.5."""
-    approach_slowdown_m: float = 0.0
+    target noise scale with it. 0.5 (the default since session 10) is the scripted demonstrations' own
+    speed: at 1.0 an early, saturated actor collided in most episodes, a jerk-limited stop from full
+    speed taking ~0.7 m at the tool tip."""
+    approach_slowdown_m: float = 0.2
     """Within this distance of the target the actor's largest command shrinks linearly with the
     distance, to `approach_floor` of `max_speed_fraction` at the target (inside the actor, so the
     export carries it; 0 turns it off). A tool closing on an energized conductor should slow down
     anyway, and a bang-bang actor at full speed moves the tip ~5 cm per step: it circles a 5 cm
-    tolerance instead of entering it (session 7's paper run)."""
+    tolerance instead of entering it (session 7's paper run). 0.2 is what both shipped policies use."""
     approach_floor: float = 0.2
     """The fraction of the largest command left at the target itself (with `approach_slowdown_m`)."""
-    total_steps: int = 600_000
-    """Environment steps to train for. 600k took 79 min (paper) and 86 min (liveline) with a second
-    training run on the other core of this 2-core machine; eval.csv shows where a run stood at 60 min."""
+    total_steps: int = 400_000
+    """Environment steps to train for, as both shipped policies. 400k took 79 min (paper, session 8)
+    with other work on the second core of this 2-core machine; eval.csv shows where a run stood at 60 min."""
     learning_starts: int = 5_000
     """Steps of warm-up actions (demonstrations or uniformly random) before updates begin."""
     demo_steps: int = 20_000

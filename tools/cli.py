@@ -233,18 +233,32 @@ class Sweep:
     """Training processes at once (this machine has 2 cores)."""
     total_steps: int | None = None
     """Override the training length of every run."""
+    train_options: str = ""
+    """Further `hotstick train` options for every run, as one string, written with the "=":
+    `--train-options="--demo-bc-weight 0"`. Checked before any run starts."""
     eval_episodes: int = 1000
     eval_seed: int = 20_000
     """Evaluation episodes are drawn with this seed, apart from every training seed."""
 
     def run(self) -> int:
-        from learn.config import ALGOS
+        import shlex
+
+        import tyro
+
+        from learn.config import ALGOS, ConfigError, TrainConfig, validate
         from tools.sweep import sweep
 
         bad = [a for a in self.algos if a not in ALGOS]
         if bad:
             return _err(f"--algos {' '.join(bad)}: must be among {', '.join(ALGOS)}")
         extra = ["--total-steps", str(self.total_steps)] if self.total_steps else []
+        extra += shlex.split(self.train_options)
+        try:  # the options every run gets, parsed and validated once here, not N times in the logs
+            validate(tyro.cli(TrainConfig, args=extra, prog="hotstick sweep --train-options"))
+        except ConfigError as exc:
+            return _err(f"--train-options: {exc}")
+        except SystemExit:  # tyro has printed what it could not parse
+            return _err(f"--train-options {self.train_options!r}: not options of hotstick train")
         return sweep(
             list(self.algos),
             list(self.seeds),

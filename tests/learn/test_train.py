@@ -154,7 +154,8 @@ def test_config_file_unknown_key_and_bad_values(tmp_path):
 
 
 def test_the_action_delay_reaches_the_task():
-    assert task_config_for(TrainConfig()).sim2real.action_delay_steps == 1
+    assert task_config_for(TrainConfig()).sim2real.action_delay_steps == 0  # the controller's command path
+    assert task_config_for(TrainConfig(action_delay_steps=1)).sim2real.action_delay_steps == 1
     task = task_config_for(TrainConfig(action_delay_steps=0, jerk_limited=False))
     assert task.sim2real.action_delay_steps == 0 and not task.jerk_limited
     assert task.sim2real.obs_noise_q_rad == SimToReal().obs_noise_q_rad  # the rest stays the default
