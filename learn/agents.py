@@ -94,7 +94,8 @@ class DDPGAgent:
         self.target_noise, self.target_noise_clip = target_noise, target_noise_clip
         self.policy_delay = max(1, int(policy_delay))
         self.bc_weight = bc_weight
-        self._n_updates = 0
+        self.n_updates = 0
+        """Critic updates so far: the phase of the actor's delayed updates (set on resume)."""
 
     def observe(self, obs: np.ndarray) -> None:
         """Update the observation statistics from a batch of raw observations (targets follow in
@@ -143,10 +144,10 @@ class DDPGAgent:
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
-        self._n_updates += 1
+        self.n_updates += 1
         stats = {"critic_loss": critic_loss.item(), "q_mean": q.detach().mean().item()}
 
-        if self._n_updates % self.policy_delay == 0:
+        if self.n_updates % self.policy_delay == 0:
             self.critic.requires_grad_(False)  # the actor step needs dQ/da, not the critic's own gradients
             q_pi = self.critic(obs, self.actor.normalized(obs))
             actor_loss = -q_pi.mean()

@@ -85,7 +85,9 @@ def save_checkpoint(
     replay: dict[str, np.ndarray] | None,
     rng: dict[str, Any] | None,
     demos: dict[str, np.ndarray] | None = None,
+    loop: dict[str, Any] | None = None,
 ) -> None:
+    """`loop` is the training loop's own state between steps (tensors, numbers, lists of them)."""
     payload = {
         "format": FORMAT,
         "robot_id": ROBOT_ID,
@@ -97,6 +99,7 @@ def save_checkpoint(
         "replay": _to_tensors(replay) if replay is not None else {},
         "rng": rng or {},
         "demos": _to_tensors(demos) if demos is not None else {},
+        "loop": loop or {},
     }
     buf = io.BytesIO()
     torch.save(payload, buf)

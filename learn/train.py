@@ -10,7 +10,9 @@
       best.pt            the policy of the best periodic evaluation (success minus collision rate)
 
 `--resume RUN` continues from checkpoint.pt: a killed run loses at most the steps since the last
-checkpoint. The episode in flight at the checkpoint is started afresh.
+checkpoint. Checkpoints are written at the first episode end after every `checkpoint_every_steps`, with
+the loop's own state, so a resumed run retraces the one that was killed step for step (the same
+losses, episodes and weights); the log rows the killed run wrote after its checkpoint are dropped.
 """
 
 from __future__ import annotations
@@ -109,7 +111,9 @@ def policy_fn(agent):
 class _Logs:
     """CSV files appended row by row (flushed, so a kill loses nothing written) and TensorBoard."""
 
-    def __init__(self, out: Path, resume: bool) -> None:
+    def __init__(self, out: Path, resume: bool, episodes_done: int = 0) -> None:
+        """On resume the rows of episodes after the checkpoint's (`episodes_done`), which the killed
+        run wrote and the resumed one runs again, are dropped first."""
         from torch.utils.tensorboard import SummaryWriter
 
         self.tb = SummaryWriter(str(out / "tb"))
@@ -132,7 +136,15 @@ class _Logs:
             ),
         ):
             path = out / f"{name}.csv"
-            new = not (resume and path.exists())
+            lines = path.read_text().splitlines(keepends=True) if resume and path.exists() else []
+            new = not lines  # (a header is flushed with the first row: a kill before it leaves nothing)
+            if not new:
+                # A whole row (a kill can cut the last one) of an episode the checkpoint holds.
+                kept = [lines[0]] + [
+                    ln for ln in lines[1:] if ln.endswith("\n") and int(ln.split(",", 1)[0]) <= episodes_done
+                ]
+                if len(kept) < len(lines):
+                    atomic_write_text(path, "".join(kept))
             f = path.open("w" if new else "a", newline="")
             w = csv.writer(f)
             if new:
@@ -196,13 +208,16 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
             m.load_state_dict(ckpt["modules"][k])
         for k, o in agent.optimizers().items():
             o.load_state_dict(ckpt["optimizers"][k])
+        if hasattr(agent, "n_updates"):  # the actor's delayed updates keep their phase
+            agent.n_updates = counters["updates"]
         replay.load_state(ckpt["replay"])
         if demos is not None and ckpt.get("demos") is not None:
             demos.load_state(ckpt["demos"])
         restore_rng(ckpt["rng"], rng, env.task.random, env.task.episode_random)
-    logs = _logs = _Logs(out, resume)
+    logs = _logs = _Logs(out, resume, counters["episode"])
 
     def checkpoint(path: Path, with_replay: bool) -> None:
+        counters["wall_s"] = time.perf_counter() - t0
         save_checkpoint(
             path,
             config=to_jsonable(cfg),
@@ -212,12 +227,25 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
             replay=replay.state() if with_replay else None,
             demos=demos.state() if with_replay and demos is not None else None,
             rng=rng_state(rng, env.task.random, env.task.episode_random),
+            loop={
+                "update_debt": update_debt,
+                "pending_obs": torch.from_numpy(np.array(seen).reshape(-1, LAYOUT.size)),
+                "recent": [bool(r) for r in recent],
+                "episode_source": json.dumps(env.task.source.state()),
+            },
         )
 
     # -- the loop ----------------------------------------------------------------------------
-    t0 = time.perf_counter()
+    t0 = time.perf_counter() - counters.get("wall_s", 0.0)  # wall_s in the logs runs on across a resume
     last_report = 0.0
     recent = deque(maxlen=50)
+    update_debt = 0.0
+    seen: list[np.ndarray] = []
+    if ckpt is not None and ckpt.get("loop"):
+        update_debt = float(ckpt["loop"]["update_debt"])
+        seen = list(ckpt["loop"]["pending_obs"].numpy())
+        recent.extend(ckpt["loop"]["recent"])
+        env.task.source.load_state(json.loads(ckpt["loop"]["episode_source"]))
 
     def demonstrator():
         """The scripted reach for a new episode while demonstrations last (None after, and for DQN)."""
@@ -229,9 +257,9 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
     ts = env.reset()
     obs = ts.observation["observation"]
     demo = demonstrator()
-    seen: list[np.ndarray] = [obs]
+    if ckpt is None:
+        seen.append(obs)
     ep_return, ep_len = 0.0, 0
-    update_debt = 0.0
     while counters["global_step"] < cfg.total_steps:
         step = counters["global_step"]
         if demo is not None:
@@ -287,10 +315,6 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
                 if score > counters.get("best_score", -math.inf):
                     counters["best_score"], counters["best_step"] = score, counters["global_step"]
                     checkpoint(out / "best.pt", with_replay=False)
-            ts = env.reset()
-            obs = ts.observation["observation"]
-            demo = demonstrator()
-            ep_return, ep_len = 0.0, 0
 
         if counters["global_step"] >= cfg.learning_starts:
             update_debt += cfg.updates_per_step
@@ -311,8 +335,15 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
                         raise FloatingPointError(f"non-finite training statistics at step {step}: {stats}")
             replay.advance(counters["global_step"] / cfg.total_steps)
 
-        if counters["global_step"] % cfg.checkpoint_every_steps == 0:
-            checkpoint(out / "checkpoint.pt", with_replay=True)
+        if ts.last():
+            # Between episodes, after this step's updates: all a resumed run needs is in the file.
+            if counters["global_step"] - counters.get("checkpoint_step", 0) >= cfg.checkpoint_every_steps:
+                counters["checkpoint_step"] = counters["global_step"]
+                checkpoint(out / "checkpoint.pt", with_replay=True)
+            ts = env.reset()
+            obs = ts.observation["observation"]
+            demo = demonstrator()
+            ep_return, ep_len = 0.0, 0
         now = time.perf_counter()
         if progress and now - last_report > 1.0:
             last_report = now

@@ -3,20 +3,33 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
-from core.scenario import Episode, Scenario, load_scenario
+from core.scenario import Episode, Scenario, load_scenario, parse_scenario
 from sim.families import FAMILIES, EpisodeSampler, family_scene
 
 MODES = ("single", "random", "episodes")
 
 
 class EpisodeSource(Protocol):
-    """Gives the scene and the episode of each reset."""
+    """Gives the scene and the episode of each reset. Whatever it carries from one episode to the
+    next besides `rng` is in `state()` (JSON-able), so a resumed training run meets the same episodes."""
 
     def next(self, rng: np.random.RandomState) -> tuple[Scenario, Episode]: ...
+
+    def state(self) -> dict[str, Any]: ...
+
+    def load_state(self, state: dict[str, Any]) -> None: ...
+
+
+class _Stateless:
+    def state(self) -> dict[str, Any]:
+        return {}
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        pass
 
 
 def _gen(rng: np.random.RandomState) -> np.random.Generator:
@@ -24,7 +37,7 @@ def _gen(rng: np.random.RandomState) -> np.random.Generator:
     return np.random.default_rng(int(rng.randint(0, 2**31 - 1)))
 
 
-class FixedEpisode:
+class FixedEpisode(_Stateless):
     """Always the same episode of one scenario (the paper's single-target setting)."""
 
     def __init__(self, scenario: Scenario, index: int = 0) -> None:
@@ -51,8 +64,14 @@ class ListedEpisodes:
         self._i += 1
         return self.scenario, ep
 
+    def state(self) -> dict[str, Any]:
+        return {"next": self._i}
 
-class RandomTargets:
+    def load_state(self, state: dict[str, Any]) -> None:
+        self._i = int(state["next"])
+
+
+class RandomTargets(_Stateless):
     """Fresh reachable targets and start poses in one fixed scene, by the family's rules."""
 
     def __init__(self, scenario: Scenario, family: str | None = None) -> None:
@@ -87,6 +106,16 @@ class FamilyEpisodes:
             if got is not None:
                 return self._sampler.scenario, got[0]
             self._count = 0  # a scene without reachable targets: draw another
+
+    def state(self) -> dict[str, Any]:
+        """The scene in use and how many of its episodes have been drawn."""
+        scene = None if self._sampler is None else self._sampler.scenario.to_dict()
+        return {"count": self._count, "scene": scene}
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        self._count = int(state["count"])
+        scene = state["scene"]
+        self._sampler = None if scene is None else EpisodeSampler(parse_scenario(scene, "checkpoint"), self.family)
 
 
 def episode_source(scenarios: str | Path | Scenario, mode: str, episode_index: int = 0) -> EpisodeSource:

@@ -92,17 +92,12 @@ def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
     import time
 
     out = tmp_path / "killed"
-    args = [
-        sys.executable,
-        "-m",
-        "tools.cli",
+    train_args = [
         "train",
         "--family",
         "paper",
         "--seed",
         "5",
-        "--out",
-        str(out),
         "--total-steps",
         "4000",
         "--learning-starts",
@@ -117,8 +112,11 @@ def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
         "--checkpoint-every-steps",
         "400",
         "--eval-every-episodes",
-        "100000",
+        "40",
+        "--eval-episodes",
+        "2",
     ]
+    args = [sys.executable, "-m", "tools.cli", *train_args, "--out", str(out)]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 240
     while time.time() < deadline and not (out / "checkpoint.pt").exists():
@@ -128,13 +126,26 @@ def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
     proc.wait()
     ck = load_checkpoint(out / "checkpoint.pt")  # whatever was last written is whole
     done_before = ck["counters"]["global_step"]
-    assert done_before % 400 == 0 and 0 < done_before < 4000
+    assert 400 <= done_before < 4000 and ck["counters"]["checkpoint_step"] == done_before  # between episodes
     assert not list(out.glob(".checkpoint.pt.*"))  # no temporary left that could be mistaken for one
     train(TrainConfig(out=out), resume=True)
     ck = load_checkpoint(out / "checkpoint.pt")
     assert ck["counters"]["global_step"] == 4000
-    rows = list(csv.DictReader((out / "progress.csv").open()))
-    assert int(rows[-1]["step"]) <= 4000 and len(rows) > 2
+
+    # The resumed run retraced the killed one: the same episodes, evaluations and final weights as a
+    # run never killed (the wall clock apart), and no episode logged twice.
+    straight = tmp_path / "straight"
+    assert main([*train_args, "--out", str(straight)]) == 0
+    for name in ("progress", "eval"):
+        a, b = (list(csv.DictReader((d / f"{name}.csv").open())) for d in (out, straight))
+        for r in a + b:
+            del r["wall_s"]
+        assert a == b and len(a) > 2, name
+    episodes = [int(r["episode"]) for r in csv.DictReader((out / "progress.csv").open())]
+    assert episodes == list(range(1, len(episodes) + 1))
+    wa, wb = _weights(out / "policy.pt"), _weights(straight / "policy.pt")
+    for k in wa:
+        torch.testing.assert_close(wa[k], wb[k], rtol=0, atol=0)
 
 
 def test_config_file_unknown_key_and_bad_values(tmp_path):
