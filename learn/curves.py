@@ -52,8 +52,10 @@ def plot_curves(runs_by_algo: dict[str, list[Path]], key: str, out: Path, window
 
     fig, ax = plt.subplots(figsize=(7, 4.2), dpi=120)
     for algo, runs in runs_by_algo.items():
+        # A run without a training log (a shipped policy entered for its evaluation) has no curve.
+        runs = [r for r in runs if (Path(r) / "progress.csv").exists()]
         curves = [moving_average(read_progress(r)[key], window) for r in runs]
-        n = min(len(c) for c in curves)
+        n = min((len(c) for c in curves), default=0)
         if n == 0:
             continue
         stack = np.stack([c[:n] for c in curves])

@@ -1,8 +1,11 @@
 """`hotstick sweep`: algorithms x seeds as parallel training processes, then evaluation and the tables.
 
-Resumable: a run with a policy.pt is done and skipped, a run with only a checkpoint is resumed. Each
-process writes its own log (RUN.log). The tables give mean +- std across seeds; the curves are the
-paper's figures 5 and 6 (reward and success against episodes, shaded spread).
+Resumable: a run with a policy.pt is done and skipped, a run with only a checkpoint is resumed; an
+evaluation JSON of the sweep's evaluation seed is kept, any other is done again. A run folder with
+only a policy.pt and its evaluation (a shipped policy trained elsewhere) enters the tables, not the
+curves or the convergence column. Each process writes its own log (RUN.log). The tables give
+mean +- std across seeds; the curves are the paper's figures 5 and 6 (reward and success against
+episodes, shaded spread).
 """
 
 from __future__ import annotations
@@ -43,6 +46,11 @@ def _run_all(jobs: list[tuple[list[str], Path]], parallel: int, label: str) -> l
 
 def _eval_name(family: str, mode: str, episodes: int) -> str:
     return f"eval-{family}{'-single' if mode == 'single' else ''}-{episodes}.json"
+
+
+def _evaluated_with(js: Path, eval_seed: int) -> bool:
+    """The evaluation JSON is there and drew its episodes with this seed (else it is done again)."""
+    return js.exists() and json.loads(js.read_text()).get("seed") == eval_seed
 
 
 def _mean_std(values: list[float]) -> str:
@@ -97,7 +105,7 @@ def sweep(
     for algo_runs in runs.values():
         for run in algo_runs:
             js = run / _eval_name(family, mode, eval_episodes)
-            if not js.exists():
+            if not _evaluated_with(js, eval_seed):
                 eval_jobs.append(
                     (
                         [
@@ -139,7 +147,8 @@ def sweep(
     ]
     for algo, algo_runs in runs.items():
         evals = [json.loads((r / _eval_name(family, mode, eval_episodes)).read_text()) for r in algo_runs]
-        conv = [episodes_to_converge(read_progress(r)["success"]) for r in algo_runs]
+        logged = [r for r in algo_runs if (r / "progress.csv").exists()]  # not a policy entered without its log
+        conv = [episodes_to_converge(read_progress(r)["success"]) for r in logged]
         entry = {k: [e[k] for e in evals] for k in ("success_rate", "collision_rate", "incomplete_rate", "mean_return")}
         entry["per_region"] = {
             k: {
@@ -154,7 +163,7 @@ def sweep(
             _mean_std(conv_ok)
             if len(conv_ok) == len(conv)
             else f"{_mean_std(conv_ok)} ({len(conv) - len(conv_ok)} of {len(conv)} never)"
-        )
+        ) + (f" ({len(conv)} of {len(algo_runs)} runs logged)" if len(logged) < len(algo_runs) else "")
         lines.append(
             f"| {algo} | {_mean_std([100 * v for v in entry['success_rate']])} | "
             f"{_mean_std([100 * v for v in entry['collision_rate']])} | "

@@ -1,4 +1,5 @@
 import json
+import shutil
 
 from tools.cli import main
 
@@ -28,6 +29,20 @@ def test_a_tiny_sweep_trains_evaluates_and_tabulates(tmp_path):
     assert (out / "reward.png").stat().st_size > 5000 and (out / "success.png").exists()
     # Resumable: a second call finds every run done and only rebuilds the tables.
     assert main(args) == 0
+
+    # A policy trained elsewhere enters the tables with its folder of policy.pt and evaluation; an
+    # evaluation drawn with another seed is done again.
+    elsewhere = out / "paper-random-ddpg-s2"
+    elsewhere.mkdir()
+    shutil.copy(out / "paper-random-ddpg-s1" / "policy.pt", elsewhere / "policy.pt")
+    stale = json.loads((out / "paper-random-ddpg-s1" / "eval-paper-2.json").read_text())
+    (elsewhere / "eval-paper-2.json").write_text(json.dumps({**stale, "seed": 1, "success_rate": 7.0}))
+    again = ["sweep", "--out", str(out), "--algos", "ddpg", "--seeds", "1", "2", "--total-steps", "300"]
+    assert main([*again, "--eval-episodes", "2"]) == 0
+    report = json.loads((out / "sweep.json").read_text())
+    assert len(report["algos"]["ddpg"]["success_rate"]) == 2 and 7.0 not in report["algos"]["ddpg"]["success_rate"]
+    assert json.loads((elsewhere / "eval-paper-2.json").read_text())["seed"] == report["eval_seed"]
+    assert "(1 of 2 runs logged)" in (out / "sweep.md").read_text()
 
 
 def test_a_single_target_sweep_is_evaluated_on_its_training_target(tmp_path):
