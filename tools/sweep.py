@@ -139,7 +139,8 @@ def sweep(
         "algos": {},
     }
     lines = [
-        f"## {family}, {mode} targets: {len(seeds)} seeds, {eval_episodes} evaluation episodes (seed {eval_seed}"
+        f"## {family}, {mode} targets: {len(seeds)} seed{'' if len(seeds) == 1 else 's'}, "
+        f"{eval_episodes} evaluation episodes (seed {eval_seed}"
         + (", on the training target)" if mode == "single" else ")"),
         "",
         "| algorithm | success % | collision % | incomplete % | mean return | episodes to converge |",
