@@ -56,8 +56,9 @@ class TrainConfig:
     approach_floor: float = 0.2
     """The fraction of the largest command left at the target itself (with `approach_slowdown_m`)."""
     total_steps: int = 400_000
-    """Environment steps to train for, as both shipped policies. 400k took 79 min (paper, session 8)
-    with other work on the second core of this 2-core machine; eval.csv shows where a run stood at 60 min."""
+    """Environment steps to train for, as both shipped policies. 400k took 34 min (paper, session 10)
+    with a second training run on the other core of this 2-core machine; eval.csv's wall_s shows where
+    a run stood when."""
     learning_starts: int = 5_000
     """Steps of warm-up actions (demonstrations or uniformly random) before updates begin."""
     demo_steps: int = 20_000
