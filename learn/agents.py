@@ -200,6 +200,8 @@ class DQNAgent:
         self.q_target = copy.deepcopy(self.q)
         self.opt = _adam(self.q.parameters(), lr)
         self.gamma, self.tau, self.epsilon = gamma, tau, epsilon
+        self.n_updates = 0
+        """Updates so far (as DDPGAgent's; restored on resume)."""
         self.n_actions = self.q.actions.shape[0]
 
     def observe(self, obs: np.ndarray) -> None:
@@ -232,6 +234,7 @@ class DQNAgent:
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.q.parameters(), 10.0)
         self.opt.step()
+        self.n_updates += 1
         soft_update(self.q_target, self.q, self.tau)
         return {"q_loss": loss.item(), "q_mean": q.detach().mean().item()}, td.detach().numpy()
 

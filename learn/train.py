@@ -208,8 +208,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
             m.load_state_dict(ckpt["modules"][k])
         for k, o in agent.optimizers().items():
             o.load_state_dict(ckpt["optimizers"][k])
-        if hasattr(agent, "n_updates"):  # the actor's delayed updates keep their phase
-            agent.n_updates = counters["updates"]
+        agent.n_updates = counters["updates"]  # DDPG's delayed actor updates keep their phase
         replay.load_state(ckpt["replay"])
         if demos is not None and ckpt.get("demos") is not None:
             demos.load_state(ckpt["demos"])

@@ -243,10 +243,9 @@ class Sweep:
     def run(self) -> int:
         import shlex
 
-        import tyro
-
-        from learn.config import ALGOS, ConfigError, TrainConfig, validate
+        from learn.config import ALGOS, ConfigError
         from tools.sweep import sweep
+        from tools.train_cmd import parse_train_options
 
         bad = [a for a in self.algos if a not in ALGOS]
         if bad:
@@ -254,7 +253,7 @@ class Sweep:
         extra = ["--total-steps", str(self.total_steps)] if self.total_steps else []
         extra += shlex.split(self.train_options)
         try:  # the options every run gets, parsed and validated once here, not N times in the logs
-            validate(tyro.cli(TrainConfig, args=extra, prog="hotstick sweep --train-options"))
+            parse_train_options(extra, prog="hotstick sweep --train-options")
         except ConfigError as exc:
             return _err(f"--train-options: {exc}")
         except SystemExit:  # tyro has printed what it could not parse

@@ -26,13 +26,22 @@ def _pop_option(argv: list[str], name: str) -> tuple[str | None, list[str]]:
     return value, out
 
 
-def train_main(argv: list[str]) -> int:
+def parse_train_options(argv: list[str], base=None, prog: str = "hotstick train"):
+    """`hotstick train` options over `base` (the defaults without it), validated: a TrainConfig, or
+    ConfigError for a bad value (tyro exits for what it cannot parse)."""
     import tyro
+
+    from learn.config import TrainConfig, validate
+
+    return validate(tyro.cli(TrainConfig, args=argv, default=base or TrainConfig(), prog=prog))
+
+
+def train_main(argv: list[str]) -> int:
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     from learn.checkpoint import CheckpointError
-    from learn.config import ConfigError, TrainConfig, load_config_file, validate
+    from learn.config import ConfigError, TrainConfig, load_config_file
     from learn.train import train
 
     console = Console(stderr=True)
@@ -40,10 +49,7 @@ def train_main(argv: list[str]) -> int:
     resume, argv = _pop_option(argv, "--resume")
     try:
         base = load_config_file(Path(config_path)) if config_path else TrainConfig()
-        if resume:
-            cfg = TrainConfig(out=Path(resume))
-        else:
-            cfg = validate(tyro.cli(TrainConfig, args=argv, default=base, prog="hotstick train"))
+        cfg = TrainConfig(out=Path(resume)) if resume else parse_train_options(argv, base)
     except ConfigError as exc:
         print(f"hotstick: {exc}", file=sys.stderr)
         return 2
