@@ -64,6 +64,8 @@ class DDPGAgent:
         target_noise_clip: float = 0.5,
         policy_delay: int = 1,
         bc_weight: float = 0.0,
+        action_l2: float = 0.0,
+        action_smoothness: float = 0.0,
         speed_fraction: float = 1.0,
         approach_slowdown_m: float = 0.0,
         approach_floor: float = 0.2,
@@ -94,6 +96,7 @@ class DDPGAgent:
         self.target_noise, self.target_noise_clip = target_noise, target_noise_clip
         self.policy_delay = max(1, int(policy_delay))
         self.bc_weight = bc_weight
+        self.action_l2, self.action_smoothness = action_l2, action_smoothness
         self.n_updates = 0
         """Critic updates so far: the phase of the actor's delayed updates (set on resume)."""
 
@@ -149,8 +152,21 @@ class DDPGAgent:
 
         if self.n_updates % self.policy_delay == 0:
             self.critic.requires_grad_(False)  # the actor step needs dQ/da, not the critic's own gradients
-            q_pi = self.critic(obs, self.actor.normalized(obs))
+            pi = self.actor.normalized(obs)
+            q_pi = self.critic(obs, pi)
             actor_loss = -q_pi.mean()
+            if self.action_l2 > 0 or self.action_smoothness > 0:
+                # In units of the cap, so the terms weigh the same near the target as far from it.
+                u = pi / self.actor.cap(obs)
+                if self.action_l2 > 0:
+                    l2 = u.pow(2).mean()
+                    actor_loss = actor_loss + self.action_l2 * l2
+                    stats["action_l2"] = l2.item()
+                if self.action_smoothness > 0:
+                    u_next = self.actor.normalized(nxt) / self.actor.cap(nxt)
+                    smooth = (u - u_next).pow(2).mean()
+                    actor_loss = actor_loss + self.action_smoothness * smooth
+                    stats["action_smoothness"] = smooth.item()
             if demos is not None and self.bc_weight > 0:
                 d_obs, d_act = _t(demos.obs), _t(demos.action)
                 d_pi = self.actor.normalized(d_obs)

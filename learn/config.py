@@ -74,6 +74,17 @@ class TrainConfig:
     0 turns it off."""
     demo_batch_size: int = 64
     """Demonstration transitions per actor update for that term."""
+    action_l2: float = 0.0
+    """Weight of a quadratic penalty on the actor's output in its loss, mean over joints of
+    (action / cap)^2 (the `action_l2` of OpenAI Baselines' DDPG+HER). Where the critic is indifferent
+    to a joint (the wrist joints barely move the tip) an unpenalized actor saturates it: the session-10
+    paper policy sent at least 90 % of the cap on 27-44 % of its joint commands, flipping sign from
+    step to step, and 18 of its 21 collisions in 200 episodes were a spinning wrist hitting a post
+    within 30 steps of the start. 0 turns it off."""
+    action_smoothness: float = 0.0
+    """Weight of the temporal smoothness term of CAPS (Mysore et al. 2021) in the actor's loss: mean
+    over joints of ((pi(s) - pi(s')) / cap)^2 over the batch's transitions, against a command that
+    changes sign every step (which the jerk-limited command path turns into no motion). 0 turns it off."""
     buffer_size: int = 200_000
     """Replay capacity in transitions (the paper's 2e5)."""
     batch_size: int = 128
@@ -178,6 +189,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         raise ConfigError(f"tau = {cfg.tau}: must be in (0, 1]")
     if cfg.demo_steps < 0:
         raise ConfigError(f"demo_steps = {cfg.demo_steps}: must be at least 0")
+    if cfg.action_l2 < 0 or cfg.action_smoothness < 0:
+        raise ConfigError(f"action_l2 and action_smoothness must be >= 0 ({cfg.action_l2}, {cfg.action_smoothness})")
     if cfg.demo_bc_weight < 0 or cfg.demo_batch_size < 1:
         raise ConfigError(
             f"demo_bc_weight must be >= 0 and demo_batch_size >= 1 ({cfg.demo_bc_weight}, {cfg.demo_batch_size})"
