@@ -85,6 +85,11 @@ class TrainConfig:
     """Weight of the temporal smoothness term of CAPS (Mysore et al. 2021) in the actor's loss: mean
     over joints of ((pi(s) - pi(s')) / cap)^2 over the batch's transitions, against a command that
     changes sign every step (which the jerk-limited command path turns into no motion). 0 turns it off."""
+    her_k: int = 0
+    """Hindsight relabelled copies of each transition added at the end of its episode (`learn.hindsight`,
+    the "future" strategy of Andrychowicz et al. 2017): the same step with a point the tip reached later
+    in the episode as its target. The session-10 paper policies' incomplete episodes came within 5-9 cm
+    of the 5 cm tolerance and left again. 0 turns it off; the buffer then fills (1 + her_k) times as fast."""
     buffer_size: int = 200_000
     """Replay capacity in transitions (the paper's 2e5)."""
     batch_size: int = 128
@@ -189,6 +194,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         raise ConfigError(f"tau = {cfg.tau}: must be in (0, 1]")
     if cfg.demo_steps < 0:
         raise ConfigError(f"demo_steps = {cfg.demo_steps}: must be at least 0")
+    if cfg.her_k < 0:
+        raise ConfigError(f"her_k = {cfg.her_k}: must be at least 0")
     if cfg.action_l2 < 0 or cfg.action_smoothness < 0:
         raise ConfigError(f"action_l2 and action_smoothness must be >= 0 ({cfg.action_l2}, {cfg.action_smoothness})")
     if cfg.demo_bc_weight < 0 or cfg.demo_batch_size < 1:

@@ -35,6 +35,7 @@ from learn.agents import DDPGAgent, DQNAgent
 from learn.checkpoint import load_checkpoint, restore_rng, rng_state, save_checkpoint
 from learn.config import TrainConfig, apply_preset, from_jsonable, to_jsonable, validate
 from learn.evaluate import run_episodes, summarize
+from learn.hindsight import EpisodeTrace, relabel
 from learn.replay import make_replay
 from sim.episodes import FamilyEpisodes, FixedEpisode, default_scenario
 from sim.scripted import ScriptedReach
@@ -261,6 +262,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
     if ckpt is None:
         seen.append(obs)
     ep_return, ep_len = 0.0, 0
+    trace = EpisodeTrace() if cfg.her_k > 0 else None  # (checkpoints fall between episodes: it starts empty)
     while counters["global_step"] < cfg.total_steps:
         step = counters["global_step"]
         if demo is not None:
@@ -272,11 +274,23 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
             action = rng.uniform(-1, 1, 6)
         else:
             action = agent.act(obs, rng, explore=True)
+        tip_before = env.task.clearances.tip_xyz_m.copy()
         ts = env.step(action)
         next_obs = ts.observation["observation"]
         outcome = Outcome(int(ts.observation["outcome"]))
         terminated = outcome in (Outcome.SUCCESS, Outcome.COLLISION, Outcome.CLEARANCE)
         replay.add(obs, action, ts.reward, next_obs, float(terminated))
+        if trace is not None:
+            trace.add(
+                obs,
+                action,
+                ts.reward,
+                next_obs,
+                terminated,
+                outcome == Outcome.SUCCESS,
+                tip_before,
+                env.task.clearances.tip_xyz_m.copy(),
+            )
         if demo is not None and demos is not None:
             demos.add(obs, action, ts.reward, next_obs, float(terminated))
         seen.append(next_obs)
@@ -290,6 +304,20 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
 
         if ts.last():
             counters["episode"] += 1
+            if trace is not None:
+                rc = task_config.reward
+                extra = relabel(
+                    trace,
+                    cfg.her_k,
+                    rng,
+                    rc.progress,
+                    rc.success,
+                    task_config.success_tolerance_m,
+                    env.task.episode.target_xyz,
+                )
+                for row in zip(extra.obs, extra.action, extra.reward, extra.next_obs, extra.done):
+                    replay.add(*row)
+                trace = EpisodeTrace()
             if demo is None:  # the progress bar's success rate is the learner's own
                 recent.append(outcome == Outcome.SUCCESS)
             wall = time.perf_counter() - t0

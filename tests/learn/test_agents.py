@@ -158,3 +158,63 @@ def test_behaviour_cloning_follows_only_demonstrations_the_critic_rates_higher()
         # The other joints follow the demonstration only where the filter kept it.
         assert (stats["bc_kept"] > 0.5) == kept
         assert (bool((a[:, 1:] - 0.5).abs().mean() < 0.2)) == kept
+
+
+def _indifferent_critic(agent: DDPGAgent) -> None:
+    """A critic that rates every action alike (its output layer zeroed; critic_lr 0 keeps it so)."""
+    with torch.no_grad():
+        for critic in (agent.critic, agent.critic2):
+            if critic is not None:
+                critic.net[-1].weight.zero_()
+
+
+def _replay_with_next(obs_of_next, n=256, seed=0):
+    from learn.replay import UniformReplay
+
+    rng = np.random.default_rng(seed)
+    buf = UniformReplay(n, 4, 6)
+    for _ in range(n):
+        o = rng.normal(size=4)
+        buf.add(o, rng.uniform(-1, 1, 6), 0.0, obs_of_next(o), 0.0)
+    return buf, rng
+
+
+def test_the_action_penalty_shrinks_commands_the_critic_is_indifferent_to():
+    obs = torch.randn(200, 4, generator=torch.Generator().manual_seed(1))
+    for weight in (0.0, 1.0):
+        torch.manual_seed(0)
+        agent = DDPGAgent(4, (32, 32), 1e-2, 0.0, 0.9, 0.01, 0.1, twin_critics=True, action_l2=weight)
+        _indifferent_critic(agent)
+        with torch.no_grad():
+            agent.actor.net[-2].bias.fill_(1.5)  # a saturating actor, as the paper policy's wrists
+            before = agent.actor.normalized(obs).abs().mean().item()
+        buf, rng = _replay_with_next(lambda o: o)
+        stats = {}
+        for _ in range(200):
+            stats, _ = agent.update(buf.sample(64, rng))
+        with torch.no_grad():
+            after = agent.actor.normalized(obs).abs().mean().item()
+        if weight == 0.0:
+            assert "action_l2" not in stats and after == before  # nothing else moves the actor here
+        else:
+            assert before > 0.8 and after < 0.1 and stats["action_l2"] < 0.05
+
+
+def test_the_smoothness_term_brings_the_commands_of_successive_states_together():
+    obs = torch.randn(200, 4, generator=torch.Generator().manual_seed(1))
+
+    def gap(agent):
+        with torch.no_grad():
+            return (agent.actor.normalized(obs) - agent.actor.normalized(-obs)).pow(2).mean().item()
+
+    torch.manual_seed(0)
+    agent = DDPGAgent(4, (32, 32), 3e-3, 0.0, 0.9, 0.01, 0.1, action_smoothness=1.0)
+    _indifferent_critic(agent)
+    with torch.no_grad():
+        agent.actor.net[0].weight.mul_(5.0)  # commands that change sharply from state to state
+    before = gap(agent)
+    buf, rng = _replay_with_next(lambda o: -o)  # each transition's next state: the mirrored one
+    for _ in range(300):
+        stats, _ = agent.update(buf.sample(64, rng))
+    assert before > 0.01 and gap(agent) < 0.1 * before
+    assert stats["action_smoothness"] < 0.1 * before

@@ -162,6 +162,9 @@ def test_config_file_unknown_key_and_bad_values(tmp_path):
     p.write_text("action_delay_steps = -1\n")
     with pytest.raises(ConfigError, match="action_delay_steps"):
         load_config_file(p)
+    p.write_text("action_smoothness = -0.1\n")
+    with pytest.raises(ConfigError, match="action_smoothness"):
+        load_config_file(p)
 
 
 def test_the_action_delay_reaches_the_task():
