@@ -74,22 +74,24 @@ class TrainConfig:
     0 turns it off."""
     demo_batch_size: int = 64
     """Demonstration transitions per actor update for that term."""
-    action_l2: float = 0.0
+    action_l2: float = 0.5
     """Weight of a quadratic penalty on the actor's output in its loss, mean over joints of
     (action / cap)^2 (the `action_l2` of OpenAI Baselines' DDPG+HER). Where the critic is indifferent
     to a joint (the wrist joints barely move the tip) an unpenalized actor saturates it: the session-10
     paper policy sent at least 90 % of the cap on 27-44 % of its joint commands, flipping sign from
     step to step, and 18 of its 21 collisions in 200 episodes were a spinning wrist hitting a post
-    within 30 steps of the start. 0 turns it off."""
+    within 30 steps of the start. 0.5 (default since session 11) left the wrists at 4-15 % of the cap
+    on average; 0 turns it off."""
     action_smoothness: float = 0.0
     """Weight of the temporal smoothness term of CAPS (Mysore et al. 2021) in the actor's loss: mean
     over joints of ((pi(s) - pi(s')) / cap)^2 over the batch's transitions, against a command that
     changes sign every step (which the jerk-limited command path turns into no motion). 0 turns it off."""
-    her_k: int = 0
+    her_k: int = 2
     """Hindsight relabelled copies of each transition added at the end of its episode (`learn.hindsight`,
     the "future" strategy of Andrychowicz et al. 2017): the same step with a point the tip reached later
     in the episode as its target. The session-10 paper policies' incomplete episodes came within 5-9 cm
-    of the 5 cm tolerance and left again. 0 turns it off; the buffer then fills (1 + her_k) times as fast."""
+    of the 5 cm tolerance and left again; with 2 (default since session 11) the incomplete rate fell to
+    about 1 % of training episodes. 0 turns it off; the buffer fills (1 + her_k) times as fast."""
     buffer_size: int = 200_000
     """Replay capacity in transitions (the paper's 2e5)."""
     batch_size: int = 128
@@ -151,6 +153,8 @@ PAPER_PRESET: dict[str, Any] = {
     "dqn_epsilon": 0.05,
     "demo_steps": 0,
     "demo_bc_weight": 0.0,
+    "her_k": 0,
+    "action_l2": 0.0,
 }
 
 

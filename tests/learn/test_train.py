@@ -46,7 +46,11 @@ def test_a_short_run_writes_everything(tmp_path, algo):
     ck = load_checkpoint(out / "checkpoint.pt")
     assert ck["counters"]["global_step"] == 500
     assert ck["counters"]["updates"] == 500 - 200 + 1  # one per step from learning_starts on
-    assert ck["replay"]["storage/size"] == 500
+    # Every step, and her_k hindsight copies of each step of every finished episode.
+    with (out / "progress.csv").open() as f:
+        finished = sum(int(r["length"]) for r in csv.DictReader(f))
+    assert 0 < finished <= 500 and ck["replay"]["storage/size"] == 500 + ck["config"]["her_k"] * finished
+    assert ck["config"]["her_k"] == 2
 
 
 def test_warm_up_episodes_are_scripted_demonstrations(tmp_path):
