@@ -80,8 +80,8 @@ class TrainConfig:
     to a joint (the wrist joints barely move the tip) an unpenalized actor saturates it: the session-10
     paper policy sent at least 90 % of the cap on 27-44 % of its joint commands, flipping sign from
     step to step, and 18 of its 21 collisions in 200 episodes were a spinning wrist hitting a post
-    within 30 steps of the start. 0.5 (default since session 11) left the wrists at 4-15 % of the cap
-    on average; 0 turns it off."""
+    within 30 steps of the start. With 0.5 (default since session 11) the wrist joints' mean command fell
+    from 0.30 to 0.10-0.15 of their speed limit (30 episodes); 0 turns it off."""
     action_smoothness: float = 0.0
     """Weight of the temporal smoothness term of CAPS (Mysore et al. 2021) in the actor's loss: mean
     over joints of ((pi(s) - pi(s')) / cap)^2 over the batch's transitions, against a command that
