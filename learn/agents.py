@@ -152,21 +152,18 @@ class DDPGAgent:
 
         if self.n_updates % self.policy_delay == 0:
             self.critic.requires_grad_(False)  # the actor step needs dQ/da, not the critic's own gradients
-            pi = self.actor.normalized(obs)
-            q_pi = self.critic(obs, pi)
+            # The regularizers weigh the action in units of the cap, alike near the target and far from it.
+            u = self.actor.fraction_of_cap(obs)
+            q_pi = self.critic(obs, u * self.actor.cap(obs))
             actor_loss = -q_pi.mean()
-            if self.action_l2 > 0 or self.action_smoothness > 0:
-                # In units of the cap, so the terms weigh the same near the target as far from it.
-                u = pi / self.actor.cap(obs)
-                if self.action_l2 > 0:
-                    l2 = u.pow(2).mean()
-                    actor_loss = actor_loss + self.action_l2 * l2
-                    stats["action_l2"] = l2.item()
-                if self.action_smoothness > 0:
-                    u_next = self.actor.normalized(nxt) / self.actor.cap(nxt)
-                    smooth = (u - u_next).pow(2).mean()
-                    actor_loss = actor_loss + self.action_smoothness * smooth
-                    stats["action_smoothness"] = smooth.item()
+            if self.action_l2 > 0:
+                l2 = u.pow(2).mean()
+                actor_loss = actor_loss + self.action_l2 * l2
+                stats["action_l2"] = l2.item()
+            if self.action_smoothness > 0:
+                smooth = (u - self.actor.fraction_of_cap(nxt)).pow(2).mean()
+                actor_loss = actor_loss + self.action_smoothness * smooth
+                stats["action_smoothness"] = smooth.item()
             if demos is not None and self.bc_weight > 0:
                 d_obs, d_act = _t(demos.obs), _t(demos.action)
                 d_pi = self.actor.normalized(d_obs)

@@ -86,7 +86,7 @@ def relabel(
     the end of the same or a later step (uniformly). `target_xyz` is the episode's own target,
     `progress`, `success_bonus` and `tolerance_m` the task's reward terms and success tolerance."""
     n = len(trace)
-    t = np.repeat(np.arange(n), max(k, 0))
+    t = np.repeat(np.arange(n), k)
     future = t + (rng.random(t.size) * (n - t)).astype(int)  # uniform over steps t..n-1
     goals = np.asarray(trace.tip_after, float).reshape(-1, 3)[future]
     return retarget(trace, t, goals, progress, success_bonus, tolerance_m, target_xyz)

@@ -86,9 +86,13 @@ class Actor(nn.Module):
         ramp = torch.clamp(d / self.approach_slowdown_m, max=1.0)
         return full * (self.approach_floor + (1.0 - self.approach_floor) * ramp)
 
+    def fraction_of_cap(self, obs: torch.Tensor) -> torch.Tensor:
+        """The action as a fraction of the cap in each state, in [-1, 1] (what the actor's loss terms weigh)."""
+        return self.net(self.norm(obs))
+
     def normalized(self, obs: torch.Tensor) -> torch.Tensor:
         """The task's normalized action (a fraction of each joint's speed limit), |a| <= cap(obs)."""
-        return self.net(self.norm(obs)) * self.cap(obs)
+        return self.fraction_of_cap(obs) * self.cap(obs)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         # Clipping after scaling is a no-op for tanh, but states the contract in the graph itself.
