@@ -92,6 +92,14 @@ class TrainConfig:
     in the episode as its target. The session-10 paper policies' incomplete episodes came within 5-9 cm
     of the 5 cm tolerance and left again; with 2 (default since session 11) the incomplete rate fell to
     about 1 % of training episodes. 0 turns it off; the buffer fills (1 + her_k) times as fast."""
+    collision_penalty: float = 10.0
+    """Training reward: the one-off penalty on a contact or a clearance breach (the task's
+    `RewardConfig.collision`). Evaluation always scores with the task's standard reward, so returns
+    compare across runs whatever a run trained with."""
+    near_clearance_penalty: float = 0.2
+    """Training reward: the per-step penalty at full depth into the 0.1 m band beyond the minimum
+    approach distance and beyond obstacles (`RewardConfig.near_clearance`), growing linearly from the
+    band's edge: the dense signal that a link is closing on a post before it touches."""
     buffer_size: int = 200_000
     """Replay capacity in transitions (the paper's 2e5)."""
     batch_size: int = 128
@@ -202,6 +210,11 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         raise ConfigError(f"her_k = {cfg.her_k}: must be at least 0")
     if cfg.action_l2 < 0 or cfg.action_smoothness < 0:
         raise ConfigError(f"action_l2 and action_smoothness must be >= 0 ({cfg.action_l2}, {cfg.action_smoothness})")
+    if cfg.collision_penalty < 0 or cfg.near_clearance_penalty < 0:
+        raise ConfigError(
+            "collision_penalty and near_clearance_penalty must be >= 0 "
+            f"({cfg.collision_penalty}, {cfg.near_clearance_penalty})"
+        )
     if cfg.demo_bc_weight < 0 or cfg.demo_batch_size < 1:
         raise ConfigError(
             f"demo_bc_weight must be >= 0 and demo_batch_size >= 1 ({cfg.demo_bc_weight}, {cfg.demo_batch_size})"

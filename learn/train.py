@@ -39,7 +39,7 @@ from learn.hindsight import EpisodeTrace, relabel
 from learn.replay import make_replay
 from sim.episodes import FamilyEpisodes, FixedEpisode, default_scenario
 from sim.scripted import ScriptedReach
-from sim.task import Outcome, SimToReal, TaskConfig, make_env
+from sim.task import Outcome, RewardConfig, SimToReal, TaskConfig, make_env
 
 
 def code_version() -> str:
@@ -165,7 +165,14 @@ class _Logs:
 
 
 def task_config_for(cfg: TrainConfig) -> TaskConfig:
-    """The task a run trains and validates on: the default task with the run's command-path options."""
+    """The task a run trains on: the default task with the run's command-path options and reward."""
+    reward = RewardConfig(collision=cfg.collision_penalty, near_clearance=cfg.near_clearance_penalty)
+    return dataclasses.replace(evaluation_task_for(cfg), reward=reward)
+
+
+def evaluation_task_for(cfg: TrainConfig) -> TaskConfig:
+    """The task a run's policy is validated and evaluated on: its command path, the standard reward
+    (the outcome does not depend on the reward; the mean return then compares across runs)."""
     sim2real = dataclasses.replace(SimToReal(), action_delay_steps=cfg.action_delay_steps)
     return TaskConfig(jerk_limited=cfg.jerk_limited, sim2real=sim2real)
 
@@ -337,7 +344,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
             logs.tb.add_scalar("train/return", ep_return, counters["global_step"])
             logs.tb.add_scalar("train/success_50", float(np.mean(recent)) if recent else 0.0, counters["global_step"])
             if counters["episode"] % cfg.eval_every_episodes == 0:
-                summary = evaluate_now(cfg, agent, task_config, counters, logs, t0, progress)
+                summary = evaluate_now(cfg, agent, evaluation_task_for(cfg), counters, logs, t0, progress)
                 # Keep the best policy on the validation set (eval_seed; the final evaluation draws
                 # other seeds): the policy's success swings by 20 points between evaluations.
                 score = summary["success_rate"] - summary["collision_rate"]

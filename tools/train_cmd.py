@@ -135,14 +135,14 @@ def _task_of(training_config: dict | None):
     task for an artifact that does not say. An option a config does not name predates it: it takes
     the value training had then (`_BEFORE_THE_OPTION`), else its default."""
     from learn.config import TrainConfig, from_jsonable
-    from learn.train import task_config_for
+    from learn.train import evaluation_task_for
     from sim.task import TaskConfig
 
     if training_config is None:
         return TaskConfig()
     known = {k: v for k, v in training_config.items() if k in TrainConfig.__dataclass_fields__}
     known = {**_BEFORE_THE_OPTION, **known}
-    return task_config_for(from_jsonable(known))
+    return evaluation_task_for(from_jsonable(known))
 
 
 def eval_main(
@@ -160,7 +160,7 @@ def eval_main(
     from core.io import atomic_write_text
     from learn.checkpoint import CheckpointError
     from learn.evaluate import markdown_table, run_episodes, summarize
-    from learn.train import task_config_for
+    from learn.train import evaluation_task_for
     from sim.episodes import FamilyEpisodes, FixedEpisode, ListedEpisodes, default_scenario
     from sim.families import FAMILIES
     from tools.cli import _scenario_arg
@@ -173,7 +173,7 @@ def eval_main(
         else:
             act, cfg = load_policy(policy)
             algo = cfg.algo
-            task = task_config_for(cfg)
+            task = evaluation_task_for(cfg)
     except CheckpointError as exc:
         print(f"hotstick: {exc}", file=sys.stderr)
         return 2

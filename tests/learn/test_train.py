@@ -9,8 +9,8 @@ import torch
 
 from learn.checkpoint import CheckpointError, load_checkpoint
 from learn.config import ConfigError, TrainConfig, load_config_file
-from learn.train import task_config_for, train
-from sim.task import SimToReal
+from learn.train import evaluation_task_for, task_config_for, train
+from sim.task import RewardConfig, SimToReal
 from tools.cli import main
 
 
@@ -169,6 +169,9 @@ def test_config_file_unknown_key_and_bad_values(tmp_path):
     p.write_text("action_smoothness = -0.1\n")
     with pytest.raises(ConfigError, match="action_smoothness"):
         load_config_file(p)
+    p.write_text("collision_penalty = -1.0\n")
+    with pytest.raises(ConfigError, match="collision_penalty"):
+        load_config_file(p)
 
 
 def test_the_action_delay_reaches_the_task():
@@ -177,6 +180,15 @@ def test_the_action_delay_reaches_the_task():
     task = task_config_for(TrainConfig(action_delay_steps=0, jerk_limited=False))
     assert task.sim2real.action_delay_steps == 0 and not task.jerk_limited
     assert task.sim2real.obs_noise_q_rad == SimToReal().obs_noise_q_rad  # the rest stays the default
+
+
+def test_the_training_reward_shapes_training_only():
+    cfg = TrainConfig(collision_penalty=30.0, near_clearance_penalty=1.0, action_delay_steps=1)
+    trained, evaluated = task_config_for(cfg), evaluation_task_for(cfg)
+    assert (trained.reward.collision, trained.reward.near_clearance) == (30.0, 1.0)
+    assert trained.reward.progress == RewardConfig().progress and trained.reward.success == RewardConfig().success
+    assert evaluated.reward == RewardConfig()  # returns compare across runs
+    assert dataclasses.replace(trained, reward=RewardConfig()) == evaluated  # same command path otherwise
 
 
 def test_cli_refuses_bad_input_before_training(tmp_path, capsys):
