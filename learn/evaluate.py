@@ -2,11 +2,12 @@
 
 Success, collision (a clearance violation counts as a collision) and incomplete rates, overall and
 per region (1 middle, 2 right, 3 left), mean return and the closest approach, as a dict for JSON and
-as the paper's tables in markdown.
+as the paper's tables in markdown; and for the collisions, what touched what and how soon.
 """
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -27,6 +28,12 @@ class EpisodeRecord:
     steps: int
     min_conductor_margin_m: float
     min_obstacle_m: float
+    hit: str | None = None
+    """For a collision: "robot part / what it touched" (`LiveLineReach.hit`), when known."""
+
+
+STEP_BINS = ((1, 10), (11, 30), (31, None))
+"""Control steps into the episode at which collisions are counted (the early ones are start poses)."""
 
 
 def run_episodes(
@@ -55,6 +62,7 @@ def run_episodes(
                 steps,
                 float(task.min_margin_m),
                 float(task.min_obstacle_m),
+                " / ".join(task.hit) if task.hit else None,
             )
         )
         if progress:
@@ -88,8 +96,19 @@ def summarize(recs: list[EpisodeRecord]) -> dict:
         # Closest approach of the conductive arm beyond the MAD (liveline), or to obstacles (paper).
         "min_clearance_m": float(min(margins)) if margins else float(min(r.min_obstacle_m for r in recs)),
         "min_obstacle_distance_m": float(min(r.min_obstacle_m for r in recs)) if recs else 0.0,
+        "collisions": _collisions(recs),
     }
     return summary
+
+
+def _collisions(recs: list[EpisodeRecord]) -> dict:
+    """Collisions by contact pair (most frequent first) and by how soon they came."""
+    hits = [r for r in recs if r.outcome in (Outcome.COLLISION, Outcome.CLEARANCE) and r.hit]
+    by_step = {}
+    for lo, hi in STEP_BINS:
+        name = f"{lo}-{hi}" if hi else f"{lo}+"
+        by_step[name] = sum(lo <= r.steps and (hi is None or r.steps <= hi) for r in hits)
+    return {"by_contact": dict(Counter(r.hit for r in hits).most_common()), "by_step": by_step}
 
 
 def markdown_table(summary: dict, title: str = "") -> str:
@@ -116,4 +135,9 @@ def markdown_table(summary: dict, title: str = "") -> str:
         f"mean return {summary['mean_return']:.2f} ± {summary['std_return']:.2f}; "
         f"closest approach {summary['min_clearance_m']:+.3f} m",
     ]
+    hits = summary.get("collisions", {})
+    if hits.get("by_contact"):
+        top = ", ".join(f"{pair} {n}" for pair, n in list(hits["by_contact"].items())[:5])
+        steps = ", ".join(f"{name}: {n}" for name, n in hits["by_step"].items())
+        lines.append(f"collisions by contact: {top}; by step: {steps}")
     return "\n".join(lines).strip() + "\n"

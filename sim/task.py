@@ -126,6 +126,8 @@ class LiveLineReach(base.Task):
         self._kin: Kinematics | None = None
         self._builder: ObservationBuilder | None = None
         self.outcome = Outcome.RUNNING
+        self.hit: tuple[str, str] | None = None
+        """What ended a collision episode: (robot part, what it touched, or "MAD" for the clearance)."""
         self.episode: Episode | None = None
 
     # -- scene ----------------------------------------------------------------------------------
@@ -217,6 +219,7 @@ class LiveLineReach(base.Task):
             self._smoother = JerkLimitedSmoother(physics.timestep())
             self._smoother.reset(episode.q0_rad)
         self.outcome = Outcome.RUNNING
+        self.hit = None
         self._reached = False
         self._reward = 0.0
         self._prev_distance = None
@@ -304,6 +307,7 @@ class LiveLineReach(base.Task):
         outcome = Outcome.RUNNING
         if margin < 0.0:
             outcome = Outcome.CLEARANCE
+            self.hit = (self._robot.capsules[int(np.argmin(clear.conductor_margin_m))].name, "MAD")
         elif self._contact_collision(physics):
             outcome = Outcome.COLLISION
         elif self.tip_distance_m <= self.config.success_tolerance_m or self._reached:
@@ -331,6 +335,7 @@ class LiveLineReach(base.Task):
         self.outcome = outcome
 
     def _contact_collision(self, physics: mujoco.Physics) -> bool:
+        """Does the robot touch anything it must not? Records the first such pair of geoms in `hit`."""
         n = physics.data.ncon
         if n == 0:
             return False
@@ -347,7 +352,12 @@ class LiveLineReach(base.Task):
             allowed = ((c1 == 2) & (g2 == target_geom)) | ((c2 == 2) & (g1 == target_geom))
         else:
             allowed = np.zeros(n, bool)
-        return bool(np.any(involved & ~allowed))
+        bad = np.flatnonzero(involved & ~allowed)
+        if bad.size == 0:
+            return False
+        a, b = self._geom_names[g1[bad[0]]], self._geom_names[g2[bad[0]]]
+        self.hit = (a, b) if c1[bad[0]] in (1, 2) else (b, a)  # the robot's part first
+        return True
 
     def get_observation(self, physics: mujoco.Physics) -> collections.OrderedDict:
         measured = np.concatenate([physics.data.qpos[:N_JOINTS], physics.data.qvel[:N_JOINTS]])

@@ -85,6 +85,15 @@ def test_driving_the_arm_into_the_ground_is_a_collision():
         ts = env.step(down)
     assert Outcome(int(ts.observation["outcome"])) in (Outcome.COLLISION,)
     assert ts.reward < -5
+    part, touched = env.task.hit  # what ended it, robot part first (falling forward, a post comes first)
+    assert part in {c.name for c in env.task._robot.capsules}
+    assert touched == "ground" or touched.startswith("obstacle/")
+    names = env.task._geom_names
+    data = env.physics.data
+    touching = {frozenset((names[c.geom1], names[c.geom2])) for c in data.contact[: data.ncon]}
+    assert frozenset((part, touched)) in touching  # the pair named is a real contact of the last state
+    env.reset()
+    assert env.task.hit is None  # a new episode starts clean
 
 
 def test_entering_the_clearance_ends_the_episode():
@@ -104,6 +113,7 @@ def test_entering_the_clearance_ends_the_episode():
     ts = env.step(np.zeros(6))
     assert Outcome(int(ts.observation["outcome"])) == Outcome.CLEARANCE
     assert float(ts.observation["min_conductor_margin_m"]) < 0
+    assert env.task.hit[1] == "MAD" and env.task.hit[0] in {c.name for c in env.task._robot.capsules}
     assert ts.last() and ts.discount == 0.0
 
 
