@@ -56,9 +56,9 @@ class TrainConfig:
     approach_floor: float = 0.2
     """The fraction of the largest command left at the target itself (with `approach_slowdown_m`)."""
     total_steps: int = 400_000
-    """Environment steps to train for, as both shipped policies. 400k took 34 min (paper, session 10)
-    with a second training run on the other core of this 2-core machine; eval.csv's wall_s shows where
-    a run stood when."""
+    """Environment steps to train for, as both shipped policies. With the session-12 defaults 400k took
+    40 min (paper, seed 2: 2,416 s) with a second training run on the other core of this 2-core machine,
+    and 65-66 min with three runs on the two; eval.csv's wall_s shows where a run stood when."""
     learning_starts: int = 5_000
     """Steps of warm-up actions (demonstrations or uniformly random) before updates begin."""
     demo_steps: int = 20_000
@@ -92,14 +92,18 @@ class TrainConfig:
     in the episode as its target. The session-10 paper policies' incomplete episodes came within 5-9 cm
     of the 5 cm tolerance and left again; with 2 (default since session 11) the incomplete rate fell to
     about 1 % of training episodes. 0 turns it off; the buffer fills (1 + her_k) times as fast."""
-    collision_penalty: float = 10.0
+    collision_penalty: float = 30.0
     """Training reward: the one-off penalty on a contact or a clearance breach (the task's
-    `RewardConfig.collision`). Evaluation always scores with the task's standard reward, so returns
-    compare across runs whatever a run trained with."""
-    near_clearance_penalty: float = 0.2
+    `RewardConfig.collision`, 10). With 30 and `near_clearance_penalty` 1.0 (default since session 12)
+    three paper seeds went from 79.3 +- 1.4 / 16.3 +- 1.7 % success / collision to 84.5 +- 1.1 /
+    11.3 +- 1.0 % on 1,000 held-out episodes; 50 and 2.0 (seed 2) cut collisions to 9.9 % but left
+    16.7 % of the episodes hovering short of the target. Validation and evaluation always score with
+    the task's standard reward, so returns compare across runs whatever a run trained with."""
+    near_clearance_penalty: float = 1.0
     """Training reward: the per-step penalty at full depth into the 0.1 m band beyond the minimum
-    approach distance and beyond obstacles (`RewardConfig.near_clearance`), growing linearly from the
-    band's edge: the dense signal that a link is closing on a post before it touches."""
+    approach distance and beyond obstacles (`RewardConfig.near_clearance`, 0.2), growing linearly
+    from the band's edge: the dense signal that a link is closing on a post before it touches. At 1.0
+    a step at full depth costs what 10 cm of progress toward the target earns."""
     buffer_size: int = 200_000
     """Replay capacity in transitions (the paper's 2e5)."""
     batch_size: int = 128
@@ -163,6 +167,8 @@ PAPER_PRESET: dict[str, Any] = {
     "demo_bc_weight": 0.0,
     "her_k": 0,
     "action_l2": 0.0,
+    "collision_penalty": 10.0,
+    "near_clearance_penalty": 0.2,
 }
 
 

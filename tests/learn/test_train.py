@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from learn.checkpoint import CheckpointError, load_checkpoint
-from learn.config import ConfigError, TrainConfig, load_config_file
+from learn.config import ConfigError, TrainConfig, apply_preset, load_config_file
 from learn.train import evaluation_task_for, task_config_for, train
 from sim.task import RewardConfig, SimToReal
 from tools.cli import main
@@ -189,6 +189,8 @@ def test_the_training_reward_shapes_training_only():
     assert trained.reward.progress == RewardConfig().progress and trained.reward.success == RewardConfig().success
     assert evaluated.reward == RewardConfig()  # returns compare across runs
     assert dataclasses.replace(trained, reward=RewardConfig()) == evaluated  # same command path otherwise
+    assert task_config_for(apply_preset(TrainConfig(preset="paper"))).reward == RewardConfig()  # the paper's reward
+    assert task_config_for(TrainConfig()).reward.collision > RewardConfig().collision  # the default shapes it
 
 
 def test_cli_refuses_bad_input_before_training(tmp_path, capsys):
