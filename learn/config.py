@@ -248,8 +248,21 @@ def to_jsonable(cfg: TrainConfig) -> dict[str, Any]:
     return d
 
 
+BEFORE_THE_OPTION: dict[str, Any] = {
+    "action_delay_steps": 1,
+    "her_k": 0,
+    "action_l2": 0.0,
+    "action_smoothness": 0.0,
+    "collision_penalty": 10.0,
+    "near_clearance_penalty": 0.2,
+}
+"""What a run recorded before an option existed trained with: a resumed or evaluated run keeps it
+instead of taking a default that changed since (the reward, hindsight and the command delay did)."""
+
+
 def from_jsonable(d: dict[str, Any]) -> TrainConfig:
-    d = dict(d)
+    """A recorded config; an option it does not name predates it and takes `BEFORE_THE_OPTION`'s value."""
+    d = {**BEFORE_THE_OPTION, **d}
     d["out"] = Path(d["out"])
     d["hidden"] = tuple(d["hidden"])
     return TrainConfig(**d)

@@ -126,14 +126,10 @@ def _onnx_policy(path: Path):
     return act, p.metadata.get("hotstick.algo", "onnx"), json.loads(training) if training else None
 
 
-# Training's command path before each option existed; its default has since changed (session 10: 0).
-_BEFORE_THE_OPTION = {"action_delay_steps": 1}
-
-
 def _task_of(training_config: dict | None):
     """The task a policy was trained on (its command-path options), for its evaluation; the default
     task for an artifact that does not say. An option a config does not name predates it: it takes
-    the value training had then (`_BEFORE_THE_OPTION`), else its default."""
+    the value training had then (`learn.config.BEFORE_THE_OPTION`), else its default."""
     from learn.config import TrainConfig, from_jsonable
     from learn.train import evaluation_task_for
     from sim.task import TaskConfig
@@ -141,7 +137,6 @@ def _task_of(training_config: dict | None):
     if training_config is None:
         return TaskConfig()
     known = {k: v for k, v in training_config.items() if k in TrainConfig.__dataclass_fields__}
-    known = {**_BEFORE_THE_OPTION, **known}
     return evaluation_task_for(from_jsonable(known))
 
 

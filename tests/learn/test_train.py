@@ -8,7 +8,15 @@ import pytest
 import torch
 
 from learn.checkpoint import CheckpointError, load_checkpoint
-from learn.config import ConfigError, TrainConfig, apply_preset, load_config_file
+from learn.config import (
+    BEFORE_THE_OPTION,
+    ConfigError,
+    TrainConfig,
+    apply_preset,
+    from_jsonable,
+    load_config_file,
+    to_jsonable,
+)
 from learn.train import evaluation_task_for, task_config_for, train
 from sim.task import RewardConfig, SimToReal
 from tools.cli import main
@@ -191,6 +199,16 @@ def test_the_training_reward_shapes_training_only():
     assert dataclasses.replace(trained, reward=RewardConfig()) == evaluated  # same command path otherwise
     assert task_config_for(apply_preset(TrainConfig(preset="paper"))).reward == RewardConfig()  # the paper's reward
     assert task_config_for(TrainConfig()).reward.collision > RewardConfig().collision  # the default shapes it
+
+
+def test_a_recorded_config_keeps_what_it_trained_with_before_an_option_existed():
+    recorded = to_jsonable(TrainConfig(seed=4))
+    for name in BEFORE_THE_OPTION:
+        del recorded[name]
+    cfg = from_jsonable(recorded)
+    assert cfg.seed == 4 and (cfg.her_k, cfg.collision_penalty, cfg.action_delay_steps) == (0, 10.0, 1)
+    assert task_config_for(cfg).reward == RewardConfig()  # a resumed pre-session-12 run keeps its reward
+    assert from_jsonable(to_jsonable(TrainConfig())) == TrainConfig()  # a config that names them keeps them
 
 
 def test_cli_refuses_bad_input_before_training(tmp_path, capsys):
