@@ -201,6 +201,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
     torch.set_num_threads(cfg.torch_threads)
     rng = np.random.default_rng(cfg.seed)
     task_config = task_config_for(cfg)
+    eval_task = evaluation_task_for(cfg)  # validation scores with the standard reward
     env = make_env(episode_source_for(cfg), task_config, seed=cfg.seed)
     agent = make_agent(cfg)
     replay = make_replay(
@@ -344,7 +345,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
             logs.tb.add_scalar("train/return", ep_return, counters["global_step"])
             logs.tb.add_scalar("train/success_50", float(np.mean(recent)) if recent else 0.0, counters["global_step"])
             if counters["episode"] % cfg.eval_every_episodes == 0:
-                summary = evaluate_now(cfg, agent, evaluation_task_for(cfg), counters, logs, t0, progress)
+                summary = evaluate_now(cfg, agent, eval_task, counters, logs, t0, progress)
                 # Keep the best policy on the validation set (eval_seed; the final evaluation draws
                 # other seeds): the policy's success swings by 20 points between evaluations.
                 score = summary["success_rate"] - summary["collision_rate"]
