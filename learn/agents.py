@@ -1,7 +1,9 @@
 """PER-DDPG, DDPG and DQN on the same task and observation.
 
 DDPG (Lillicrap et al. 2016) with the paper's TD target (its equations 12-13):
-    y = r + gamma (1 - done) Q'(s', mu'(s')),   L_critic = mean_i w_i (Q(s_i, a_i) - y_i)^2
+    y = r + gamma^m (1 - done) Q'(s', mu'(s')),   L_critic = mean_i w_i (Q(s_i, a_i) - y_i)^2
+where m = 1 is the paper's target and m > 1 an n-step transition (`learn.nstep`: r is then the
+discounted sum of m rewards and s' the state m steps on).
 Plain DDPG overestimates here: its critic ran away (mean Q ~ +180 against true returns ~ -10 after
 80k steps). Three well-known corrections (Fujimoto et al. 2018, TD3) are options, on in the default
 preset and off in the paper preset: twin critics with y from the smaller target (`twin_critics`),
@@ -128,6 +130,7 @@ class DDPGAgent:
         demonstrations the filter turns the term off by itself."""
         obs, act, rew = _t(batch.obs), _t(batch.action), _t(batch.reward)
         nxt, done, w = _t(batch.next_obs), _t(batch.done), _t(batch.weights)
+        discount = self.gamma ** _t(batch.steps)  # gamma^m for an m-step transition (learn.nstep)
         with torch.no_grad():
             a_next = self.actor_target.normalized(nxt)
             if self.target_noise > 0:
@@ -138,7 +141,7 @@ class DDPGAgent:
             q_next = self.critic_target(nxt, a_next)
             if self.critic2_target is not None:
                 q_next = torch.minimum(q_next, self.critic2_target(nxt, a_next))
-            y = rew + self.gamma * (1.0 - done) * q_next
+            y = rew + discount * (1.0 - done) * q_next
         q = self.critic(obs, act)
         td = y - q
         critic_loss = (w * td.pow(2)).mean()
@@ -235,11 +238,12 @@ class DQNAgent:
     def update(self, batch: Batch) -> tuple[dict[str, float], np.ndarray]:
         obs, act, rew = _t(batch.obs), _t(batch.action), _t(batch.reward)
         nxt, done, w = _t(batch.next_obs), _t(batch.done), _t(batch.weights)
+        discount = self.gamma ** _t(batch.steps)  # gamma^m for an m-step transition (learn.nstep)
         idx = self._action_index(act)
         with torch.no_grad():
             # Double DQN target: the online net picks, the target net evaluates.
             best = self.q.q_values(nxt).argmax(dim=1, keepdim=True)
-            y = rew + self.gamma * (1.0 - done) * self.q_target.q_values(nxt).gather(1, best).squeeze(1)
+            y = rew + discount * (1.0 - done) * self.q_target.q_values(nxt).gather(1, best).squeeze(1)
         q = self.q.q_values(obs).gather(1, idx[:, None]).squeeze(1)
         td = y - q
         loss = (w * F.smooth_l1_loss(q, y, reduction="none")).mean()

@@ -92,6 +92,10 @@ class TrainConfig:
     in the episode as its target. The session-10 paper policies' incomplete episodes came within 5-9 cm
     of the 5 cm tolerance and left again; with 2 (default since session 11) the incomplete rate fell to
     about 1 % of training episodes. 0 turns it off; the buffer fills (1 + her_k) times as fast."""
+    n_step: int = 1
+    """Steps per replayed transition (`learn.nstep`): the critic's target sums this many rewards
+    before it bootstraps with gamma^n, so a penalty reaches the states that led to it sooner; the
+    hindsight copies are n-step under their own targets. 1 is the one-step target of the paper."""
     collision_penalty: float = 30.0
     """Training reward: the one-off penalty on a contact or a clearance breach (the task's
     `RewardConfig.collision`, 10). With 30 and `near_clearance_penalty` 1.0 (default since session 12)
@@ -214,6 +218,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         raise ConfigError(f"demo_steps = {cfg.demo_steps}: must be at least 0")
     if cfg.her_k < 0:
         raise ConfigError(f"her_k = {cfg.her_k}: must be at least 0")
+    if cfg.n_step < 1:
+        raise ConfigError(f"n_step = {cfg.n_step}: must be at least 1")
     if cfg.action_l2 < 0 or cfg.action_smoothness < 0:
         raise ConfigError(f"action_l2 and action_smoothness must be >= 0 ({cfg.action_l2}, {cfg.action_smoothness})")
     if cfg.collision_penalty < 0 or cfg.near_clearance_penalty < 0:
@@ -253,6 +259,7 @@ BEFORE_THE_OPTION: dict[str, Any] = {
     "her_k": 0,
     "action_l2": 0.0,
     "action_smoothness": 0.0,
+    "n_step": 1,
     "collision_penalty": 10.0,
     "near_clearance_penalty": 0.2,
 }

@@ -56,6 +56,8 @@ class Relabelled:
     reward: np.ndarray
     next_obs: np.ndarray
     done: np.ndarray
+    steps: np.ndarray
+    """Steps each transition spans (1 unless relabelled with `n_step` > 1)."""
 
 
 def with_target(obs: np.ndarray, target_xyz: np.ndarray) -> np.ndarray:
@@ -81,15 +83,48 @@ def relabel(
     success_bonus: float,
     tolerance_m: float,
     target_xyz: np.ndarray,
+    n_step: int = 1,
+    gamma: float = 1.0,
 ) -> Relabelled:
     """`k` relabelled copies of every transition of `trace`, each with a target the tip reached at
     the end of the same or a later step (uniformly). `target_xyz` is the episode's own target,
-    `progress`, `success_bonus` and `tolerance_m` the task's reward terms and success tolerance."""
+    `progress`, `success_bonus` and `tolerance_m` the task's reward terms and success tolerance.
+    With `n_step` > 1 each copy is an n-step transition under its own target (`learn.nstep`),
+    discounted with `gamma`: it ends early where that target is reached or the episode ends."""
     n = len(trace)
     t = np.repeat(np.arange(n), k)
     future = t + (rng.random(t.size) * (n - t)).astype(int)  # uniform over steps t..n-1
     goals = np.asarray(trace.tip_after, float).reshape(-1, 3)[future]
-    return retarget(trace, t, goals, progress, success_bonus, tolerance_m, target_xyz)
+    if n_step == 1:
+        return retarget(trace, t, goals, progress, success_bonus, tolerance_m, target_xyz)
+    return _n_step(trace, t, goals, n_step, gamma, progress, success_bonus, tolerance_m, target_xyz)
+
+
+def _n_step(trace, t, goals, n_step, gamma, progress, success_bonus, tolerance_m, target_xyz) -> Relabelled:
+    """n-step transitions from steps `t` under `goals`: the one-step relabelled rewards of steps
+    t..t+n-1 summed with gamma^j, up to the first that ends the episode under that goal."""
+    if len(trace) == 0 or len(t) == 0:
+        return retarget(trace, t, goals, progress, success_bonus, tolerance_m, target_xyz)
+    c, j = len(t), np.arange(n_step)
+    at = t[:, None] + j[None, :]  # (c, n): the steps each copy spans, if the episode lasts
+    inside = at < len(trace)
+    one = retarget(
+        trace, np.minimum(at, len(trace) - 1).ravel(), np.repeat(goals, n_step, axis=0),
+        progress, success_bonus, tolerance_m, target_xyz,
+    )  # fmt: skip
+    reward, done = one.reward.reshape(c, n_step), one.done.reshape(c, n_step) > 0
+    ended_before = (np.cumsum(done, axis=1) - done) > 0  # an earlier step of this copy ended it
+    kept = inside & ~ended_before
+    m = kept.sum(axis=1)  # >= 1: step t itself is always inside and nothing ends before it
+    last = np.arange(c) * n_step + m - 1  # the copy's last step, in `one`'s rows
+    return Relabelled(
+        obs=one.obs[np.arange(c) * n_step],
+        action=one.action[np.arange(c) * n_step],
+        reward=(kept * reward * gamma ** j[None, :]).sum(axis=1).astype(np.float32),
+        next_obs=one.next_obs[last],
+        done=one.done[last],
+        steps=m.astype(np.float32),
+    )
 
 
 def retarget(
@@ -104,7 +139,7 @@ def retarget(
     """Transitions `steps` of `trace` with targets `goals` (one row each) instead of `target_xyz`."""
     if len(trace) == 0 or len(steps) == 0:
         empty = np.zeros((0,), np.float32)
-        return Relabelled(empty, empty, empty, empty, empty)
+        return Relabelled(empty, empty, empty, empty, empty, empty)
     t = np.asarray(steps, int)
     obs, next_obs = np.asarray(trace.obs, np.float32), np.asarray(trace.next_obs, np.float32)
     tip0, tip1 = np.asarray(trace.tip_before, float), np.asarray(trace.tip_after, float)
@@ -122,4 +157,5 @@ def retarget(
         reward=(free[t] + moved + success_bonus * reached).astype(np.float32),
         next_obs=with_target(next_obs[t], goals),
         done=(reached | collided[t]).astype(np.float32),
+        steps=np.ones(len(t), np.float32),
     )

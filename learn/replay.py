@@ -21,7 +21,7 @@ import numpy as np
 
 from learn.sumtree import SumTree
 
-FIELDS = ("obs", "action", "reward", "next_obs", "done")
+FIELDS = ("obs", "action", "reward", "next_obs", "done", "steps")
 
 
 @dataclass(frozen=True)
@@ -32,6 +32,9 @@ class Batch:
     next_obs: np.ndarray
     done: np.ndarray
     """1.0 where the episode terminated (success, collision): no bootstrap. Time limits are not done."""
+    steps: np.ndarray
+    """Steps the transition spans (`learn.nstep`): `reward` is their discounted sum and the target
+    bootstraps with gamma^steps. 1 for one-step transitions."""
     indices: np.ndarray
     weights: np.ndarray
     """Importance-sampling weights (all ones for uniform replay)."""
@@ -50,11 +53,12 @@ class TransitionStorage:
             "reward": np.zeros(capacity, np.float32),
             "next_obs": np.zeros((capacity, obs_size), np.float32),
             "done": np.zeros(capacity, np.float32),
+            "steps": np.ones(capacity, np.float32),
         }
         self.cursor = 0
         self.size = 0
 
-    def add(self, obs, action, reward, next_obs, done) -> int:
+    def add(self, obs, action, reward, next_obs, done, steps: int = 1) -> int:
         """Store one transition, overwriting the oldest when full; returns its index."""
         i = self.cursor
         d = self.data
@@ -63,6 +67,7 @@ class TransitionStorage:
         d["reward"][i] = reward
         d["next_obs"][i] = next_obs
         d["done"][i] = done
+        d["steps"][i] = steps
         self.cursor = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
         return i
@@ -83,6 +88,9 @@ class TransitionStorage:
         if n > self.capacity:
             raise ValueError(f"checkpointed buffer holds {n} transitions, capacity is {self.capacity}")
         for k, v in self.data.items():
+            if k == "steps" and "data/steps" not in state:
+                v[:n] = 1.0  # a buffer saved before n-step returns holds one-step transitions
+                continue
             src = np.asarray(state[f"data/{k}"])
             if src.shape[1:] != v.shape[1:]:
                 raise ValueError(f"checkpointed {k} has shape {src.shape[1:]}, expected {v.shape[1:]}")
@@ -101,8 +109,8 @@ class UniformReplay:
     def __len__(self) -> int:
         return self.storage.size
 
-    def add(self, obs, action, reward, next_obs, done) -> None:
-        self.storage.add(obs, action, reward, next_obs, done)
+    def add(self, obs, action, reward, next_obs, done, steps: int = 1) -> None:
+        self.storage.add(obs, action, reward, next_obs, done, steps)
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
         idx = rng.integers(0, self.storage.size, size=batch_size)
@@ -142,8 +150,8 @@ class PrioritizedReplay(UniformReplay):
         self.beta = beta0
         self.tree = SumTree(capacity)
 
-    def add(self, obs, action, reward, next_obs, done) -> None:
-        i = self.storage.add(obs, action, reward, next_obs, done)
+    def add(self, obs, action, reward, next_obs, done, steps: int = 1) -> None:
+        i = self.storage.add(obs, action, reward, next_obs, done, steps)
         top = self.tree.max
         # New transitions enter at the maximum (1 before any update) so each is replayed soon.
         self.tree.update(np.array([i]), np.array([top if top > 0 else 1.0]))

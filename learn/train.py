@@ -36,6 +36,7 @@ from learn.checkpoint import load_checkpoint, restore_rng, rng_state, save_check
 from learn.config import TrainConfig, apply_preset, from_jsonable, to_jsonable, validate
 from learn.evaluate import run_episodes, summarize
 from learn.hindsight import EpisodeTrace, relabel
+from learn.nstep import NStepWindow
 from learn.replay import make_replay
 from sim.episodes import FamilyEpisodes, FixedEpisode, default_scenario
 from sim.scripted import ScriptedReach
@@ -271,6 +272,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
         seen.append(obs)
     ep_return, ep_len = 0.0, 0
     trace = EpisodeTrace() if cfg.her_k > 0 else None  # (checkpoints fall between episodes: it starts empty)
+    window = NStepWindow(cfg.n_step, cfg.gamma)  # empty between episodes too
     while counters["global_step"] < cfg.total_steps:
         step = counters["global_step"]
         if demo is not None:
@@ -287,7 +289,11 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
         next_obs = ts.observation["observation"]
         outcome = Outcome(int(ts.observation["outcome"]))
         terminated = outcome in (Outcome.SUCCESS, Outcome.COLLISION, Outcome.CLEARANCE)
-        replay.add(obs, action, ts.reward, next_obs, float(terminated))
+        for row in window.push(obs, action, ts.reward, next_obs, terminated):
+            replay.add(*row)
+        if ts.last():
+            for row in window.flush():  # a time limit: what is left, bootstrapped where it stops
+                replay.add(*row)
         if trace is not None:
             trace.add(
                 obs,
@@ -322,8 +328,10 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
                     rc.success,
                     task_config.success_tolerance_m,
                     env.task.episode.target_xyz,
+                    cfg.n_step,
+                    cfg.gamma,
                 )
-                for row in zip(extra.obs, extra.action, extra.reward, extra.next_obs, extra.done):
+                for row in zip(extra.obs, extra.action, extra.reward, extra.next_obs, extra.done, extra.steps):
                     replay.add(*row)
                 trace = EpisodeTrace()
             if demo is None:  # the progress bar's success rate is the learner's own

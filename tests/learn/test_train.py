@@ -61,6 +61,21 @@ def test_a_short_run_writes_everything(tmp_path, algo):
     assert ck["config"]["her_k"] == 2
 
 
+def test_an_n_step_run_replays_every_step_once_with_its_span(tmp_path):
+    out = train(_cfg(tmp_path, n_step=3, her_k=1))
+    ck = load_checkpoint(out / "checkpoint.pt")
+    assert ck["config"]["n_step"] == 3
+    with (out / "progress.csv").open() as f:
+        finished = sum(int(r["length"]) for r in csv.DictReader(f))
+    # Each step goes in once (those of the unfinished last episode once its window fills), and each
+    # finished episode's steps once more as hindsight copies.
+    size = int(ck["replay"]["storage/size"])
+    assert 2 * finished <= size <= 500 + finished
+    steps = np.asarray(ck["replay"]["storage/data/steps"])[:size]
+    # Shorter spans only at an episode's end (and where a hindsight copy reaches its own target).
+    assert set(np.unique(steps)) == {1.0, 2.0, 3.0} and np.mean(steps == 3.0) > 0.5
+
+
 def test_warm_up_episodes_are_scripted_demonstrations(tmp_path):
     # Demonstrations reach targets; uniformly random warm-up actions on the same episodes almost never do.
     demo = train(_cfg(tmp_path / "demo", total_steps=1500, learning_starts=1500, demo_steps=1500))
@@ -176,6 +191,9 @@ def test_config_file_unknown_key_and_bad_values(tmp_path):
         load_config_file(p)
     p.write_text("action_smoothness = -0.1\n")
     with pytest.raises(ConfigError, match="action_smoothness"):
+        load_config_file(p)
+    p.write_text("n_step = 0\n")
+    with pytest.raises(ConfigError, match="n_step"):
         load_config_file(p)
     p.write_text("collision_penalty = -1.0\n")
     with pytest.raises(ConfigError, match="collision_penalty"):
