@@ -108,6 +108,10 @@ class TrainConfig:
     approach distance and beyond obstacles (`RewardConfig.near_clearance`, 0.2), growing linearly
     from the band's edge: the dense signal that a link is closing on a post before it touches. At 1.0
     a step at full depth costs what 10 cm of progress toward the target earns."""
+    line_contact_penalty: float = 0.0
+    """Training reward: the per-step penalty while the tool touches its target conductor short of the
+    target (`RewardConfig.line_contact`, 0). The task allows the contact; behind the safety layer
+    the arm held by the line lags its setpoints and the layer stops it (tracking error)."""
     buffer_size: int = 200_000
     """Replay capacity in transitions (the paper's 2e5)."""
     batch_size: int = 128
@@ -222,10 +226,10 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         raise ConfigError(f"n_step = {cfg.n_step}: must be at least 1")
     if cfg.action_l2 < 0 or cfg.action_smoothness < 0:
         raise ConfigError(f"action_l2 and action_smoothness must be >= 0 ({cfg.action_l2}, {cfg.action_smoothness})")
-    if cfg.collision_penalty < 0 or cfg.near_clearance_penalty < 0:
+    if min(cfg.collision_penalty, cfg.near_clearance_penalty, cfg.line_contact_penalty) < 0:
         raise ConfigError(
-            "collision_penalty and near_clearance_penalty must be >= 0 "
-            f"({cfg.collision_penalty}, {cfg.near_clearance_penalty})"
+            "collision_penalty, near_clearance_penalty and line_contact_penalty must be >= 0 "
+            f"({cfg.collision_penalty}, {cfg.near_clearance_penalty}, {cfg.line_contact_penalty})"
         )
     if cfg.demo_bc_weight < 0 or cfg.demo_batch_size < 1:
         raise ConfigError(
@@ -262,6 +266,7 @@ BEFORE_THE_OPTION: dict[str, Any] = {
     "n_step": 1,
     "collision_penalty": 10.0,
     "near_clearance_penalty": 0.2,
+    "line_contact_penalty": 0.0,
 }
 """What a run recorded before an option existed trained with: a resumed or evaluated run keeps it
 instead of taking a default that changed since (the reward, hindsight and the command delay did)."""

@@ -30,6 +30,8 @@ class EpisodeRecord:
     min_obstacle_m: float
     hit: str | None = None
     """For a collision: "robot part / what it touched" (`LiveLineReach.hit`), when known."""
+    line_contact_steps: int = 0
+    """Steps with the tool on its target conductor before the target (`LiveLineReach.line_contact_steps`)."""
 
 
 STEP_BINS = ((1, 10), (11, 30), (31, None))
@@ -63,6 +65,7 @@ def run_episodes(
                 float(task.min_margin_m),
                 float(task.min_obstacle_m),
                 " / ".join(task.hit) if task.hit else None,
+                int(task.line_contact_steps),
             )
         )
         if progress:
@@ -97,6 +100,8 @@ def summarize(recs: list[EpisodeRecord]) -> dict:
         "min_clearance_m": float(min(margins)) if margins else float(min(r.min_obstacle_m for r in recs)),
         "min_obstacle_distance_m": float(min(r.min_obstacle_m for r in recs)) if recs else 0.0,
         "collisions": _collisions(recs),
+        # Allowed, but behind the safety layer a tool held by the line becomes a tracking stop.
+        "line_contact_rate": sum(r.line_contact_steps > 0 for r in recs) / max(1, len(recs)),
     }
     return summary
 
@@ -140,4 +145,8 @@ def markdown_table(summary: dict, title: str = "") -> str:
         top = ", ".join(f"{pair} {n}" for pair, n in list(hits["by_contact"].items())[:5])
         steps = ", ".join(f"{name}: {n}" for name, n in hits["by_step"].items())
         lines.append(f"collisions by contact: {top}; by step: {steps}")
+    if summary.get("line_contact_rate"):
+        lines.append(
+            f"tool on its target conductor before the target in {100 * summary['line_contact_rate']:.1f} % of episodes"
+        )
     return "\n".join(lines).strip() + "\n"

@@ -11,7 +11,8 @@ is relabelled from what it already holds plus the true tip positions before and 
 task's reward uses those, not the noisy measured ones): the target-free part of its reward is kept and
 the target terms are recomputed. In `liveline` the conductor the tool may touch stays the episode's
 own; a relabelled target off that conductor keeps that allowance (the tool's contacts are judged as in
-the episode that happened).
+the episode that happened, and so is the line-contact penalty, charged in the steps before the
+episode's own success).
 """
 
 from __future__ import annotations

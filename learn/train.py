@@ -167,7 +167,11 @@ class _Logs:
 
 def task_config_for(cfg: TrainConfig) -> TaskConfig:
     """The task a run trains on: the default task with the run's command-path options and reward."""
-    reward = RewardConfig(collision=cfg.collision_penalty, near_clearance=cfg.near_clearance_penalty)
+    reward = RewardConfig(
+        collision=cfg.collision_penalty,
+        near_clearance=cfg.near_clearance_penalty,
+        line_contact=cfg.line_contact_penalty,
+    )
     return dataclasses.replace(evaluation_task_for(cfg), reward=reward)
 
 

@@ -79,6 +79,11 @@ class RewardConfig:
     """Band beyond the MAD (and beyond obstacles) in which the shaping penalty grows."""
     time: float = 0.01
     """Per step."""
+    line_contact: float = 0.0
+    """Per step in which the tool touches its target conductor without having reached the target.
+    The contact is allowed (the tool is insulated and works on that conductor), but a tool pressed on
+    the line elsewhere holds the arm: behind the safety layer the lag becomes a tracking stop (16 of
+    the 20 stops of session 12's liveline policy in 200 HIL episodes)."""
 
 
 @dataclass(frozen=True)
@@ -128,6 +133,10 @@ class LiveLineReach(base.Task):
         self.outcome = Outcome.RUNNING
         self.hit: tuple[str, str] | None = None
         """What ended a collision episode: (robot part, what it touched, or "MAD" for the clearance)."""
+        self.line_contact = False
+        """The tool touched its target conductor in the last control step (allowed, see `RewardConfig.line_contact`)."""
+        self.line_contact_steps = 0
+        """Control steps of this episode, before the target was reached, with the tool on its target conductor."""
         self.episode: Episode | None = None
 
     # -- scene ----------------------------------------------------------------------------------
@@ -220,6 +229,7 @@ class LiveLineReach(base.Task):
             self._smoother.reset(episode.q0_rad)
         self.outcome = Outcome.RUNNING
         self.hit = None
+        self.line_contact, self.line_contact_steps = False, 0
         self._reached = False
         self._reward = 0.0
         self._prev_distance = None
@@ -305,6 +315,7 @@ class LiveLineReach(base.Task):
         d = clear.tip_xyz_m - self.episode.target_xyz
         self.tip_distance_m = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
         outcome = Outcome.RUNNING
+        self.line_contact = False
         if margin < 0.0:
             outcome = Outcome.CLEARANCE
             self.hit = (self._robot.capsules[int(np.argmin(clear.conductor_margin_m))].name, "MAD")
@@ -317,6 +328,8 @@ class LiveLineReach(base.Task):
         if self._prev_distance is None:
             self.outcome = outcome
             return
+        pressing = self.line_contact and outcome != Outcome.SUCCESS
+        self.line_contact_steps += pressing
         rc = self.config.reward
         reward = rc.progress * (self._prev_distance - self.tip_distance_m) - rc.time
         band = rc.near_band_m
@@ -326,6 +339,7 @@ class LiveLineReach(base.Task):
         near_obstacle = np.where(clear.ground_distance_m[:N_ARM] <= od[:N_ARM] + 1e-12, np.inf, od[:N_ARM])
         nearest = min(margin, float(near_obstacle.min()), float(clear.ground_distance_m[2:N_ARM].min()))
         reward -= rc.near_clearance * min(1.0, max(0.0, (band - nearest) / band))
+        reward -= rc.line_contact * pressing
         if outcome == Outcome.SUCCESS:
             reward += rc.success
         elif outcome in (Outcome.COLLISION, Outcome.CLEARANCE):
@@ -352,6 +366,7 @@ class LiveLineReach(base.Task):
             allowed = ((c1 == 2) & (g2 == target_geom)) | ((c2 == 2) & (g1 == target_geom))
         else:
             allowed = np.zeros(n, bool)
+        self.line_contact = bool(allowed.any())
         bad = np.flatnonzero(involved & ~allowed)
         if bad.size == 0:
             return False

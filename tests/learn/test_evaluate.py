@@ -19,3 +19,23 @@ def test_collisions_are_reported_by_contact_and_by_step():
     assert s["collisions"]["by_step"]["1-10"] + s["collisions"]["by_step"]["11-30"] == 2  # a fall is quick
     assert f"collisions by contact: {pair} 2" in markdown_table(s)
     assert summarize(still)["collisions"] == {"by_contact": {}, "by_step": {"1-10": 0, "11-30": 0, "31+": 0}}
+
+
+def test_the_tool_pressed_on_its_line_is_reported():
+    import dataclasses
+
+    from sim.scripted import ScriptedReach
+
+    sc = default_scenario("liveline")
+    ep = sc.episodes[0]
+    c = sc.conductor(ep.target_conductor)
+    moved = dataclasses.replace(ep, target_xyz=ep.target_xyz + 0.3 * (c.p1 - c.p0) / np.linalg.norm(c.p1 - c.p0))
+    reach = ScriptedReach(sc, ep, seed=0)  # to the original target: the tool meets the line 0.3 m short
+    source = FixedEpisode(dataclasses.replace(sc, episodes=(moved,)), 0)
+    config = dataclasses.replace(TaskConfig(sim2real=NO_RANDOMIZATION), time_limit_s=3.0)
+    pressed = run_episodes(reach, source, 1, config, seed=0)
+    idle = run_episodes(lambda obs: np.zeros(6), source, 1, config, seed=0)
+    assert pressed[0].line_contact_steps > 10 and idle[0].line_contact_steps == 0
+    s = summarize(pressed + idle)
+    assert s["line_contact_rate"] == 0.5
+    assert "tool on its target conductor before the target in 50.0 % of episodes" in markdown_table(s)

@@ -198,6 +198,9 @@ def test_config_file_unknown_key_and_bad_values(tmp_path):
     p.write_text("collision_penalty = -1.0\n")
     with pytest.raises(ConfigError, match="collision_penalty"):
         load_config_file(p)
+    p.write_text("line_contact_penalty = -1.0\n")
+    with pytest.raises(ConfigError, match="line_contact_penalty"):
+        load_config_file(p)
 
 
 def test_the_action_delay_reaches_the_task():
@@ -209,9 +212,11 @@ def test_the_action_delay_reaches_the_task():
 
 
 def test_the_training_reward_shapes_training_only():
-    cfg = TrainConfig(collision_penalty=30.0, near_clearance_penalty=1.0, action_delay_steps=1)
+    cfg = TrainConfig(
+        collision_penalty=30.0, near_clearance_penalty=1.0, line_contact_penalty=2.0, action_delay_steps=1
+    )
     trained, evaluated = task_config_for(cfg), evaluation_task_for(cfg)
-    assert (trained.reward.collision, trained.reward.near_clearance) == (30.0, 1.0)
+    assert (trained.reward.collision, trained.reward.near_clearance, trained.reward.line_contact) == (30.0, 1.0, 2.0)
     assert trained.reward.progress == RewardConfig().progress and trained.reward.success == RewardConfig().success
     assert evaluated.reward == RewardConfig()  # returns compare across runs
     assert dataclasses.replace(trained, reward=RewardConfig()) == evaluated  # same command path otherwise

@@ -267,3 +267,37 @@ def test_a_tip_passing_through_the_target_between_control_steps_reaches_it(jerk_
     outcomes = [int(env2.step(action).observation["outcome"]) for _ in range(10)]
     assert outcomes == [Outcome.RUNNING] * 9 + [Outcome.SUCCESS]
     assert env2.task.tip_distance_m > 0.03  # the end of the step is not where it was reached
+
+
+def _pressing_episode():
+    """The liveline scene with its target moved 0.3 m along its conductor, and the scripted reach to
+    the original target: the tool comes up against the same line 0.3 m short of the target."""
+    sc = default_scenario("liveline")
+    ep = sc.episodes[0]
+    c = sc.conductor(ep.target_conductor)
+    along = (c.p1 - c.p0) / np.linalg.norm(c.p1 - c.p0)
+    moved = dataclasses.replace(ep, target_xyz=ep.target_xyz + 0.3 * along)
+    return dataclasses.replace(sc, episodes=(moved,)), ScriptedReach(sc, ep, seed=0)
+
+
+def test_the_tool_on_its_line_short_of_the_target_is_counted_and_costs_what_the_reward_says():
+    from sim.task import RewardConfig
+
+    scenario, reach = _pressing_episode()
+    runs = {}
+    for weight in (0.0, 1.5):
+        config = TaskConfig(sim2real=NO_RANDOMIZATION, reward=RewardConfig(line_contact=weight))
+        env = make_env(FixedEpisode(scenario, 0), config, seed=0)
+        ts, rewards, pressing = env.reset(), [], []
+        for _ in range(100):
+            ts = env.step(reach(ts.observation["observation"]))
+            rewards.append(ts.reward)
+            pressing.append(env.task.line_contact)
+        assert Outcome(int(ts.observation["outcome"])) == Outcome.RUNNING  # allowed: no collision
+        runs[weight] = (np.array(rewards), np.array(pressing), env.task.line_contact_steps)
+    (r0, p0, n0), (r1, p1, n1) = runs[0.0], runs[1.5]
+    np.testing.assert_array_equal(p0, p1)  # the same motion, whatever the weight
+    assert 20 < n0 == n1 == p0.sum() < 100  # the tool reaches the line and stays on it
+    np.testing.assert_allclose(r0 - r1, 1.5 * p0, atol=1e-9)  # the weight per step on the line, nothing else
+    env.reset()
+    assert env.task.line_contact_steps == 0 and not env.task.line_contact
