@@ -202,6 +202,8 @@ class SimulatedArm:
         self._truth = ObservationBuilder(Kinematics(RobotDescription(tool=scenario.tool)), self._scene)
         self.target_conductor = -1
         self._target_name: str | None = None
+        self._target_xyz: np.ndarray | None = None
+        self._tolerance_m = 0.05
         names = [self.physics.model.id2name(i, "geom") or "" for i in range(self.physics.model.ngeom)]
         arm = {"shoulder", "upper_arm", "elbow", "forearm", "wrist_1", "wrist_2", "wrist_3"}
         self._robot_geom = np.array([n in arm or n == "tool" for n in names])
@@ -210,6 +212,9 @@ class SimulatedArm:
         self.clearance_violations = 0
         self.collisions = 0
         self.first_collision: tuple[int, str, str] | None = None
+        self.line_contact_steps = 0
+        """Physics steps with the tool on its target conductor short of the target (allowed; an arm held
+        there lags its setpoints)."""
         self.limit_violations = 0
         self.min_margin_m = float("inf")
         self.physics_steps = 0
@@ -367,6 +372,8 @@ class SimulatedArm:
                 (self._tool_geom[a] or self._tool_geom[b]) and nm == self._target_name
                 for a, b, nm in zip(g1, g2, other_name)
             ]
+            short = self._target_xyz is None or np.linalg.norm(clear.tip_xyz_m - self._target_xyz) > self._tolerance_m
+            self.line_contact_steps += any(tool_on_target) and short
             hit = [k for k, (r, t) in enumerate(zip(robot, tool_on_target)) if r and not t]
             if hit:
                 self.collisions += 1
@@ -375,10 +382,15 @@ class SimulatedArm:
                     self.first_collision = (self.physics_steps, self._conductor_names[a], self._conductor_names[b])
         self.physics_steps += 1
 
-    def set_target_conductor(self, name: str | None) -> None:
-        """The conductor the tool may touch (its contacts with it are not collisions)."""
+    def set_target_conductor(
+        self, name: str | None, target_xyz: np.ndarray | None = None, tolerance_m: float = 0.05
+    ) -> None:
+        """The conductor the tool may touch (its contacts with it are not collisions); with the target
+        point, its contacts farther than `tolerance_m` from it count in `line_contact_steps`."""
         self.target_conductor = self._scene.conductor_index(name)
         self._target_name = f"conductor/{name}" if name else None
+        self._target_xyz = None if target_xyz is None else np.asarray(target_xyz, float)
+        self._tolerance_m = float(tolerance_m)
 
     def tamper_feedback(self, node: int, kind: str, cycles: int = 1) -> None:
         """Fault injection on node's position frames for the next `cycles` cycles: 'drop' (the frame

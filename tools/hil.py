@@ -72,6 +72,7 @@ def _arm_stats(arm: SimulatedArm) -> dict:
         "clearance_violations": arm.clearance_violations,
         "collisions": arm.collisions,
         "first_collision": arm.first_collision,
+        "line_contact_steps": arm.line_contact_steps,
         "limit_violations": arm.limit_violations,
         "min_clearance_m": arm.min_margin_m if math.isfinite(arm.min_margin_m) else None,
         "at_rest": bool(np.all(np.abs(arm.physics.data.qvel[:6]) < REST_RAD_S)),
@@ -101,7 +102,7 @@ def _arm_process(conn, scenario: dict, k: int, port: int, cycle_s: float, rt_pri
                 bus_options={"port": port},
             )
             with arm, frozen_heap():  # the drives' clock must not wait out a full collection either
-                arm.set_target_conductor(ep.target_conductor)
+                arm.set_target_conductor(ep.target_conductor, ep.target_xyz)
                 conn.send("ready")
                 conn.recv()  # the controller's run is over
         conn.send({**_arm_stats(arm), "arm_scheduling": obtained})
@@ -181,7 +182,7 @@ def run_episode(
             realtime_priority(rt_priority if mode == "realtime" else 0) as scheduling,
             SimulatedArm(scenario, ep.q0_rad, channel=channel, cycle_s=cycle_s, mode=mode) as arm,
         ):
-            arm.set_target_conductor(ep.target_conductor)
+            arm.set_target_conductor(ep.target_conductor, ep.target_xyz)
             with CanMaster(channel=channel, log_path=out / f"bus-{k}.log") as master:
                 ctl = Controller(scenario, ep, policy, master, cycle_s=cycle_s, mode=mode)
                 injector = None
@@ -347,7 +348,13 @@ def hil(
         "faults_injected": sum(len(r["faults_injected"]) for r in runs),
         # Handled: a controlled stop followed the fault and the arm ended at rest.
         "faults_handled": sum(len(r["faults_injected"]) for r in runs if r["stops"] and r["at_rest"]),
-        "stops": [{"episode": r["episode"], **s} for r in runs for s in r["stops"]],
+        "stops": [
+            {"episode": r["episode"], **s, "tool_on_line": r.get("line_contact_steps", 0) > 0}
+            for r in runs
+            for s in r["stops"]
+        ],
+        # Allowed (the tool works on that conductor), but an arm held by the line lags its setpoints.
+        "line_contact_episodes": sum(r.get("line_contact_steps", 0) > 0 for r in runs),
         "cycle_time_us": {
             "p50": float(np.median(compute)),
             "p99": float(np.percentile(compute, 99)),
@@ -380,7 +387,16 @@ def hil(
         f"max {report['cycle_time_us']['max']:.0f} us; deadline misses {report['deadline_misses']}",
         f"- bus load {100 * load:.1f} % of {bitrate / 1e6:g} Mbit/s (worst-case stuffing)",
         "- stops: "
-        + ("; ".join(f"ep {s['episode']} cycle {s['cycle']}: {s['cause']}" for s in report["stops"]) or "none"),
+        + (
+            "; ".join(
+                f"ep {s['episode']} cycle {s['cycle']}: {s['cause']}"
+                + (" (tool on its line)" if s["tool_on_line"] else "")
+                for s in report["stops"]
+            )
+            or "none"
+        ),
+        f"- the tool touched its target conductor short of the target in {report['line_contact_episodes']} of "
+        f"{len(runs)} episode(s) (allowed; a tool held by the line makes the arm lag its setpoints)",
         "",
         "![clearance](clearance.png) ![joints](joints.png) ![cycle time](cycle_time.png) ![bus](bus_load.png)",
         "",

@@ -213,3 +213,35 @@ def test_realtime_drives_run_one_cycle_per_sync_and_their_own_clock_without_it(r
             assert 1 <= arm.free_cycles - free <= arm.cycles - before - 1
         finally:
             master.close()
+
+
+def _pressing_configuration():
+    """Joint positions with the tool pressed on its target conductor, from the task: the scripted
+    reach to the default episode's target, run with the target moved 0.3 m along the line."""
+    import dataclasses
+
+    from sim.episodes import FixedEpisode
+    from sim.scripted import ScriptedReach
+    from sim.task import NO_RANDOMIZATION, TaskConfig, make_env
+
+    ep = SC.episodes[0]
+    c = SC.conductor(ep.target_conductor)
+    moved = dataclasses.replace(ep, target_xyz=ep.target_xyz + 0.3 * (c.p1 - c.p0) / np.linalg.norm(c.p1 - c.p0))
+    env = make_env(FixedEpisode(dataclasses.replace(SC, episodes=(moved,)), 0), TaskConfig(sim2real=NO_RANDOMIZATION))
+    reach, ts = ScriptedReach(SC, ep, seed=0), env.reset()
+    while not env.task.line_contact:
+        ts = env.step(reach(ts.observation["observation"]))
+    return env.physics.data.qpos[:6].copy(), env.task.clearances.tip_xyz_m.copy(), moved.target_xyz
+
+
+def test_the_tool_on_its_line_counts_only_short_of_the_target():
+    q, tip, elsewhere = _pressing_configuration()
+    counts = {}
+    for name, target in (("at the target", tip), ("short of it", elsewhere)):
+        with SimulatedArm(SC, q, channel=f"line-{name}") as arm:
+            arm.set_target_conductor(SC.episodes[0].target_conductor, target)
+            for _ in range(5):  # the drives not enabled: the brakes hold the arm where it is
+                arm.step()
+            assert arm.collisions == 0  # the tool on its own conductor is allowed
+            counts[name] = arm.line_contact_steps
+    assert counts["at the target"] == 0 and counts["short of it"] == 5 * arm.substeps

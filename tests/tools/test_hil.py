@@ -53,8 +53,11 @@ def test_hil_runs_the_whole_path_and_writes_the_report(tmp_path, small_policy):
         "deadline_misses",
         "bus_load",
         "invariants_ok",
+        "line_contact_episodes",
     ):
         assert key in r, key
+    assert r["line_contact_episodes"] == int(r["per_episode"][0]["line_contact_steps"] > 0)
+    assert all("tool_on_line" in s for s in r["stops"])
     assert code == (0 if r["invariants_ok"] else 1)
     assert r["invariants_ok"]
     # 6 commands, SYNC and 12 feedback frames a cycle at the default 100 Hz, plus 7 heartbeats (docs/hil.md).
