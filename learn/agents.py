@@ -71,6 +71,8 @@ class DDPGAgent:
         speed_fraction: float = 1.0,
         approach_slowdown_m: float = 0.0,
         approach_floor: float = 0.2,
+        clearance_slowdown_m: float = 0.0,
+        clearance_floor: float = 0.3,
     ) -> None:
         self.actor = Actor(
             obs_size,
@@ -78,6 +80,8 @@ class DDPGAgent:
             speed_fraction=speed_fraction,
             approach_slowdown_m=approach_slowdown_m,
             approach_floor=approach_floor,
+            clearance_slowdown_m=clearance_slowdown_m,
+            clearance_floor=clearance_floor,
         )
         self.critic = Critic(obs_size, hidden)
         self.critic.norm = self.actor.norm  # one set of observation statistics, shared

@@ -55,6 +55,15 @@ class TrainConfig:
     tolerance instead of entering it (session 7's paper run). 0.2 is what both shipped policies use."""
     approach_floor: float = 0.2
     """The fraction of the largest command left at the target itself (with `approach_slowdown_m`)."""
+    clearance_slowdown_m: float = 0.0
+    """Speed and separation inside the actor (as ISO/TS 15066 limits a robot's speed by its distance to
+    a person): within this clearance of the nearest hazard the largest command shrinks linearly, to
+    `clearance_floor` of the cap at contact (or at the MAD). The hazards are the observation's own:
+    obstacles and the ground for the elbow onward and the tool, the MAD for the conductive arm. At half
+    speed a jerk-limited stop of the shoulder takes ~0.2 m at the wrist, more than the 10 cm at which
+    half the paper family's start poses sit from a post. 0 turns it off."""
+    clearance_floor: float = 0.3
+    """The fraction of the cap left at zero clearance (with `clearance_slowdown_m`)."""
     total_steps: int = 400_000
     """Environment steps to train for, as both shipped policies. With the session-12 defaults 400k took
     40 min (paper, seed 2: 2,416 s) with a second training run on the other core of this 2-core machine,
@@ -237,6 +246,11 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         )
     if not 0 < cfg.max_speed_fraction <= 1:
         raise ConfigError(f"max_speed_fraction = {cfg.max_speed_fraction}: must be in (0, 1]")
+    if cfg.clearance_slowdown_m < 0 or not 0 < cfg.clearance_floor <= 1:
+        raise ConfigError(
+            "clearance_slowdown_m must be >= 0 and clearance_floor in (0, 1] "
+            f"({cfg.clearance_slowdown_m}, {cfg.clearance_floor})"
+        )
     if cfg.approach_slowdown_m < 0 or not 0 < cfg.approach_floor <= 1:
         raise ConfigError(
             "approach_slowdown_m must be >= 0 and approach_floor in (0, 1] "
@@ -267,6 +281,7 @@ BEFORE_THE_OPTION: dict[str, Any] = {
     "collision_penalty": 10.0,
     "near_clearance_penalty": 0.2,
     "line_contact_penalty": 0.0,
+    "clearance_slowdown_m": 0.0,
 }
 """What a run recorded before an option existed trained with: a resumed or evaluated run keeps it
 instead of taking a default that changed since (the reward, hindsight and the command delay did)."""

@@ -61,6 +61,8 @@ class Actor(nn.Module):
         speed_fraction: float = 1.0,
         approach_slowdown_m: float = 0.0,
         approach_floor: float = 0.2,
+        clearance_slowdown_m: float = 0.0,
+        clearance_floor: float = 0.3,
     ) -> None:
         super().__init__()
         self.norm = ObservationNormalizer(obs_size)
@@ -70,21 +72,36 @@ class Actor(nn.Module):
         self.approach_slowdown_m = float(approach_slowdown_m)
         """Within this distance of the target the largest command shrinks (`TrainConfig.approach_slowdown_m`)."""
         self.approach_floor = float(approach_floor)
+        self.clearance_slowdown_m = float(clearance_slowdown_m)
+        """Within this clearance of a hazard the largest command shrinks (`TrainConfig.clearance_slowdown_m`)."""
+        self.clearance_floor = float(clearance_floor)
         tt = SLICES["tip_to_target_m"]
         self._tip_to_target = (tt.start, tt.stop)
+        od, cm = SLICES["obstacle_distance_m"], SLICES["conductor_margin_m"]
+        # The elbow onward and the tool against obstacles (the shoulder and upper arm sit by the ground
+        # by construction), the conductive arm against the MAD.
+        self._clearances = (od.start + 2, od.stop, cm.start, cm.stop)
         self.register_buffer("action_scale", torch.as_tensor(DQ_MAX_RAD_S, dtype=torch.float32))
 
     def cap(self, obs: torch.Tensor) -> torch.Tensor:
         """The largest |normalized action| in each observation's state, shape (..., 1): the speed
-        fraction, less near the target with the approach slowdown. Computed from the raw observation,
-        so the export carries it and noise added outside can be held to it."""
-        full = torch.full((*obs.shape[:-1], 1), self.speed_fraction, dtype=obs.dtype)
-        if self.approach_slowdown_m <= 0:
-            return full
-        a, b = self._tip_to_target
-        d = torch.sqrt(torch.sum(obs[..., a:b] ** 2, dim=-1, keepdim=True))
-        ramp = torch.clamp(d / self.approach_slowdown_m, max=1.0)
-        return full * (self.approach_floor + (1.0 - self.approach_floor) * ramp)
+        fraction, less near the target with the approach slowdown and near a hazard with the
+        clearance slowdown. Computed from the raw observation, so the export carries it and noise
+        added outside can be held to it."""
+        cap = torch.full((*obs.shape[:-1], 1), self.speed_fraction, dtype=obs.dtype)
+        if self.approach_slowdown_m > 0:
+            a, b = self._tip_to_target
+            d = torch.sqrt(torch.sum(obs[..., a:b] ** 2, dim=-1, keepdim=True))
+            ramp = torch.clamp(d / self.approach_slowdown_m, max=1.0)
+            cap = cap * (self.approach_floor + (1.0 - self.approach_floor) * ramp)
+        if self.clearance_slowdown_m > 0:
+            o0, o1, c0, c1 = self._clearances
+            nearest = torch.minimum(
+                torch.amin(obs[..., o0:o1], dim=-1, keepdim=True), torch.amin(obs[..., c0:c1], dim=-1, keepdim=True)
+            )
+            ramp = torch.clamp(nearest / self.clearance_slowdown_m, min=0.0, max=1.0)
+            cap = cap * (self.clearance_floor + (1.0 - self.clearance_floor) * ramp)
+        return cap
 
     def fraction_of_cap(self, obs: torch.Tensor) -> torch.Tensor:
         """The action as a fraction of the cap in each state, in [-1, 1] (what the actor's loss terms weigh)."""

@@ -81,6 +81,8 @@ def make_agent(cfg: TrainConfig, n: int = LAYOUT.size):
         speed_fraction=cfg.max_speed_fraction,
         approach_slowdown_m=cfg.approach_slowdown_m,
         approach_floor=cfg.approach_floor,
+        clearance_slowdown_m=cfg.clearance_slowdown_m,
+        clearance_floor=cfg.clearance_floor,
     )
 
 

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import torch
 
 from core.robot import DQ_MAX_RAD_S
@@ -86,6 +87,38 @@ def test_the_approach_slowdown_holds_commands_and_exploration_to_its_ramp():
         assert torch.allclose(out.abs().max(0).values, cap * limit, rtol=1e-3), d  # saturated, at the cap
         acts = np.array([agent.act(o, rng, explore=True) for o in obs])
         assert np.abs(acts).max() <= cap + 1e-6 and np.isclose(np.abs(acts).max(), cap), d
+
+
+def test_the_clearance_slowdown_holds_the_cap_to_the_nearest_hazards_ramp():
+    from core.observation import LAYOUT, SLICES
+
+    actor = Actor(LAYOUT.size, (16,), speed_fraction=0.5, clearance_slowdown_m=0.2, clearance_floor=0.3)
+    od, cm = SLICES["obstacle_distance_m"], SLICES["conductor_margin_m"]
+    far = np.zeros(LAYOUT.size, np.float32)
+    far[od], far[cm] = 1.5, 1.5
+    far[SLICES["tip_to_target_m"]] = [1.0, 0.0, 0.0]
+
+    def cap(**set_to):
+        o = far.copy()
+        for field, (i, v) in set_to.items():
+            o[SLICES[field].start + i] = v
+        with torch.no_grad():
+            return float(actor.cap(torch.as_tensor(o)[None])[0, 0])
+
+    assert cap() == pytest.approx(0.5)  # nothing near: the speed fraction
+    # The ramp: the floor at contact, linear to the full cap at 0.2 m, for any capsule from the elbow on.
+    for i, d, expected in ((2, 0.0, 0.15), (4, 0.1, 0.325), (7, 0.2, 0.5), (5, -0.05, 0.15)):
+        assert cap(obstacle_distance_m=(i, d)) == pytest.approx(expected), (i, d)
+    assert cap(conductor_margin_m=(6, 0.05)) == pytest.approx(0.5 * (0.3 + 0.7 * 0.25))  # the MAD too
+    # The shoulder and upper arm sit by the ground by construction: they do not slow the arm.
+    assert cap(obstacle_distance_m=(0, 0.04)) == cap(obstacle_distance_m=(1, 0.06)) == pytest.approx(0.5)
+    # With the approach slowdown both apply.
+    both = Actor(LAYOUT.size, (16,), speed_fraction=0.5, approach_slowdown_m=0.2, clearance_slowdown_m=0.2)
+    o = far.copy()
+    o[SLICES["tip_to_target_m"]] = [0.1, 0.0, 0.0]
+    o[od.start + 3] = 0.1
+    with torch.no_grad():
+        assert float(both.cap(torch.as_tensor(o)[None])[0, 0]) == pytest.approx(0.5 * 0.6 * 0.65)
 
 
 def test_normalizer_matches_batch_statistics():

@@ -97,3 +97,25 @@ def test_cli_export_from_a_run(tmp_path):
     assert (tmp_path / "x.onnx").stat().st_size < 5 * 2**20
     assert main(["export", "--checkpoint", str(tmp_path / "nope.pt"), "--out", str(tmp_path / "y.onnx")]) == 2
     assert not (tmp_path / "y.onnx").exists()
+
+
+def test_the_speed_caps_inside_the_actor_reach_the_onnx_graph(tmp_path):
+    from core.observation import SLICES
+
+    torch.manual_seed(1)
+    actor = Actor(LAYOUT.size, (32,), speed_fraction=0.5, approach_slowdown_m=0.2, clearance_slowdown_m=0.2)
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.mul_(50.0)  # saturated: the output is the cap
+    rng = np.random.default_rng(2)
+    obs = rng.normal(size=(400, LAYOUT.size)).astype(np.float32)
+    obs[:, SLICES["obstacle_distance_m"]] = rng.uniform(0.0, 0.4, size=(400, 8))
+    obs[:, SLICES["conductor_margin_m"]] = rng.uniform(0.0, 0.4, size=(400, 7))
+    path = tmp_path / "p.onnx"
+    export_policy(actor, path, metadata=policy_metadata({}, "per-ddpg", "paper", 0, {}), parity_obs=obs)
+    got = ort.InferenceSession(str(path)).run(None, {"obs": obs})[0]
+    with torch.no_grad():
+        cap = actor.cap(torch.as_tensor(obs)).numpy()
+    assert np.all(np.abs(got) <= cap * DQ_MAX_RAD_S + 1e-4)
+    np.testing.assert_allclose((np.abs(got) / DQ_MAX_RAD_S).max(axis=1), cap[:, 0], rtol=1e-2)  # saturated
+    assert cap.min() < 0.2 and cap.max() <= 0.5  # the ramps are exercised

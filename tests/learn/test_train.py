@@ -198,6 +198,9 @@ def test_config_file_unknown_key_and_bad_values(tmp_path):
     p.write_text("collision_penalty = -1.0\n")
     with pytest.raises(ConfigError, match="collision_penalty"):
         load_config_file(p)
+    p.write_text("clearance_floor = 0\n")
+    with pytest.raises(ConfigError, match="clearance_floor"):
+        load_config_file(p)
     p.write_text("line_contact_penalty = -1.0\n")
     with pytest.raises(ConfigError, match="line_contact_penalty"):
         load_config_file(p)
