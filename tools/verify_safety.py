@@ -697,7 +697,13 @@ def safe_evaluate(
         task = env.task
         records.append(
             EpisodeRecord(
-                outcome, task.episode.region, c.episode_return, c.physics_steps, c.min_clearance_m, c.min_clearance_m
+                outcome,
+                task.episode.region,
+                c.episode_return,
+                c.physics_steps,
+                c.min_clearance_m,
+                c.min_clearance_m,
+                line_contact_steps=int(task.line_contact_steps),  # judged by the task at each control step
             )
         )
     return records
