@@ -13,6 +13,9 @@ from core.observation import SLICES
 from core.robot import DQ_MAX_RAD_S
 
 CLIP_STD = 5.0
+SLOWED_FROM_CAPSULE = 2
+"""The clearance slowdown watches obstacles from this capsule on (the elbow): the shoulder and upper
+arm sit by the ground by construction."""
 
 
 class ObservationNormalizer(nn.Module):
@@ -78,9 +81,8 @@ class Actor(nn.Module):
         tt = SLICES["tip_to_target_m"]
         self._tip_to_target = (tt.start, tt.stop)
         od, cm = SLICES["obstacle_distance_m"], SLICES["conductor_margin_m"]
-        # The elbow onward and the tool against obstacles (the shoulder and upper arm sit by the ground
-        # by construction), the conductive arm against the MAD.
-        self._clearances = (od.start + 2, od.stop, cm.start, cm.stop)
+        # The elbow onward and the tool against obstacles, the conductive arm against the MAD.
+        self._clearances = (od.start + SLOWED_FROM_CAPSULE, od.stop, cm.start, cm.stop)
         self.register_buffer("action_scale", torch.as_tensor(DQ_MAX_RAD_S, dtype=torch.float32))
 
     def cap(self, obs: torch.Tensor) -> torch.Tensor:
