@@ -24,14 +24,10 @@ def test_collisions_are_reported_by_contact_and_by_step():
 def test_the_tool_pressed_on_its_line_is_reported():
     import dataclasses
 
-    from sim.scripted import ScriptedReach
+    from tests.sim.test_task import pressing_episode
 
-    sc = default_scenario("liveline")
-    ep = sc.episodes[0]
-    c = sc.conductor(ep.target_conductor)
-    moved = dataclasses.replace(ep, target_xyz=ep.target_xyz + 0.3 * (c.p1 - c.p0) / np.linalg.norm(c.p1 - c.p0))
-    reach = ScriptedReach(sc, ep, seed=0)  # to the original target: the tool meets the line 0.3 m short
-    source = FixedEpisode(dataclasses.replace(sc, episodes=(moved,)), 0)
+    scenario, reach = pressing_episode()  # the tool meets its line 0.3 m short of the target
+    source = FixedEpisode(scenario, 0)
     config = dataclasses.replace(TaskConfig(sim2real=NO_RANDOMIZATION), time_limit_s=3.0)
     pressed = run_episodes(reach, source, 1, config, seed=0)
     idle = run_episodes(lambda obs: np.zeros(6), source, 1, config, seed=0)

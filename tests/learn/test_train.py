@@ -180,30 +180,20 @@ def test_config_file_unknown_key_and_bad_values(tmp_path):
     p.write_text('algo = "ddpg"\nbatch_size = 32\nhidden = [64, 64]\n')
     cfg = load_config_file(p)
     assert cfg.algo == "ddpg" and cfg.hidden == (64, 64)
-    p.write_text("batch_sise = 32\n")
-    with pytest.raises(ConfigError, match="batch_sise"):
-        load_config_file(p)
-    p.write_text("gamma = 1.5\n")
-    with pytest.raises(ConfigError, match="gamma"):
-        load_config_file(p)
-    p.write_text("action_delay_steps = -1\n")
-    with pytest.raises(ConfigError, match="action_delay_steps"):
-        load_config_file(p)
-    p.write_text("action_smoothness = -0.1\n")
-    with pytest.raises(ConfigError, match="action_smoothness"):
-        load_config_file(p)
-    p.write_text("n_step = 0\n")
-    with pytest.raises(ConfigError, match="n_step"):
-        load_config_file(p)
-    p.write_text("collision_penalty = -1.0\n")
-    with pytest.raises(ConfigError, match="collision_penalty"):
-        load_config_file(p)
-    p.write_text("clearance_floor = 0\n")
-    with pytest.raises(ConfigError, match="clearance_floor"):
-        load_config_file(p)
-    p.write_text("line_contact_penalty = -1.0\n")
-    with pytest.raises(ConfigError, match="line_contact_penalty"):
-        load_config_file(p)
+    # Each refused by the name of what is wrong.
+    for line, name in (
+        ("batch_sise = 32", "batch_sise"),
+        ("gamma = 1.5", "gamma"),
+        ("action_delay_steps = -1", "action_delay_steps"),
+        ("action_smoothness = -0.1", "action_smoothness"),
+        ("n_step = 0", "n_step"),
+        ("collision_penalty = -1.0", "collision_penalty"),
+        ("clearance_floor = 0", "clearance_floor"),
+        ("line_contact_penalty = -1.0", "line_contact_penalty"),
+    ):
+        p.write_text(line + "\n")
+        with pytest.raises(ConfigError, match=name):
+            load_config_file(p)
 
 
 def test_the_action_delay_reaches_the_task():

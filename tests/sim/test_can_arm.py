@@ -218,20 +218,16 @@ def test_realtime_drives_run_one_cycle_per_sync_and_their_own_clock_without_it(r
 def _pressing_configuration():
     """Joint positions with the tool pressed on its target conductor, from the task: the scripted
     reach to the default episode's target, run with the target moved 0.3 m along the line."""
-    import dataclasses
-
     from sim.episodes import FixedEpisode
-    from sim.scripted import ScriptedReach
     from sim.task import NO_RANDOMIZATION, TaskConfig, make_env
+    from tests.sim.test_task import pressing_episode
 
-    ep = SC.episodes[0]
-    c = SC.conductor(ep.target_conductor)
-    moved = dataclasses.replace(ep, target_xyz=ep.target_xyz + 0.3 * (c.p1 - c.p0) / np.linalg.norm(c.p1 - c.p0))
-    env = make_env(FixedEpisode(dataclasses.replace(SC, episodes=(moved,)), 0), TaskConfig(sim2real=NO_RANDOMIZATION))
-    reach, ts = ScriptedReach(SC, ep, seed=0), env.reset()
+    scenario, reach = pressing_episode()
+    env = make_env(FixedEpisode(scenario, 0), TaskConfig(sim2real=NO_RANDOMIZATION))
+    ts = env.reset()
     while not env.task.line_contact:
         ts = env.step(reach(ts.observation["observation"]))
-    return env.physics.data.qpos[:6].copy(), env.task.clearances.tip_xyz_m.copy(), moved.target_xyz
+    return env.physics.data.qpos[:6].copy(), env.task.clearances.tip_xyz_m.copy(), scenario.episodes[0].target_xyz
 
 
 def test_the_tool_on_its_line_counts_only_short_of_the_target():

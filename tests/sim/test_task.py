@@ -269,9 +269,10 @@ def test_a_tip_passing_through_the_target_between_control_steps_reaches_it(jerk_
     assert env2.task.tip_distance_m > 0.03  # the end of the step is not where it was reached
 
 
-def _pressing_episode():
+def pressing_episode():
     """The liveline scene with its target moved 0.3 m along its conductor, and the scripted reach to
-    the original target: the tool comes up against the same line 0.3 m short of the target."""
+    the original target: the tool comes up against the same line 0.3 m short of the target (also used
+    by tests/learn/test_evaluate.py and tests/sim/test_can_arm.py)."""
     sc = default_scenario("liveline")
     ep = sc.episodes[0]
     c = sc.conductor(ep.target_conductor)
@@ -283,7 +284,7 @@ def _pressing_episode():
 def test_the_tool_on_its_line_short_of_the_target_is_counted_and_costs_what_the_reward_says():
     from sim.task import RewardConfig
 
-    scenario, reach = _pressing_episode()
+    scenario, reach = pressing_episode()
     runs = {}
     for weight in (0.0, 1.5):
         config = TaskConfig(sim2real=NO_RANDOMIZATION, reward=RewardConfig(line_contact=weight))
