@@ -162,7 +162,18 @@ class TrainConfig:
     eval_seed: int = 10_000
     """Seed of the periodic evaluation set (kept apart from training seeds)."""
     checkpoint_every_steps: int = 25_000
-    """Write a checkpoint (networks, optimizers, buffer, RNG states, counters) this often."""
+    """Write a checkpoint (networks, optimizers, buffer, RNG states, counters) this often, and a
+    snapshot of the networks alone (`snapshots/`, ~2 MB) for `select_episodes`."""
+    select_episodes: int = 0
+    """At the end of the run, score the snapshots of the last `select_window` of training and the
+    final network on this many validation episodes (`select_seed`) and make the best (success minus
+    collision rate) policy.pt (`learn.selection`); final.pt keeps the last network either way.
+    0: policy.pt is the last network."""
+    select_window: float = 0.5
+    """The fraction of training, counted back from the end, whose snapshots are candidates."""
+    select_seed: int = 20_000
+    """Seed of the validation episodes for `select_episodes`: apart from training seeds, `eval_seed`
+    and the held-out seed (30000) the reported figures use."""
     torch_threads: int = 1
     """Intra-op threads for torch: 1 is fastest for these small networks and leaves a core to the simulator."""
     extra: dict[str, Any] = field(default_factory=dict)
@@ -262,6 +273,12 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         raise ConfigError(f"updates_per_step = {cfg.updates_per_step}: must be positive")
     if not cfg.hidden or min(cfg.hidden) < 1:
         raise ConfigError(f"hidden = {cfg.hidden}: at least one layer of at least one unit")
+    if cfg.select_episodes < 0 or not 0 < cfg.select_window <= 1:
+        raise ConfigError(
+            f"select_episodes must be >= 0 and select_window in (0, 1] ({cfg.select_episodes}, {cfg.select_window})"
+        )
+    if cfg.select_episodes and cfg.select_seed in (cfg.seed, cfg.eval_seed):
+        raise ConfigError(f"select_seed = {cfg.select_seed}: must differ from seed and eval_seed")
     return cfg
 
 
@@ -282,6 +299,7 @@ BEFORE_THE_OPTION: dict[str, Any] = {
     "near_clearance_penalty": 0.2,
     "line_contact_penalty": 0.0,
     "clearance_slowdown_m": 0.0,
+    "select_episodes": 0,
 }
 """What a run recorded before an option existed trained with: a resumed or evaluated run keeps it
 instead of taking a default that changed since (the reward, hindsight and the command delay did)."""

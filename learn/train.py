@@ -6,7 +6,10 @@
       eval.csv           one row per periodic evaluation
       tb/                TensorBoard events (losses, returns, success rate)
       checkpoint.pt      the latest checkpoint: networks, optimizers, replay, RNG states, counters
-      policy.pt          the final policy (the same format, without replay and optimizers)
+      final.pt           the last networks (the same format, without replay and optimizers)
+      policy.pt          the policy the run ships: final.pt, or with `select_episodes` the best
+                         snapshot on validation episodes (`learn.selection`, listed in selection.csv)
+      snapshots/         the networks at every checkpoint, candidates for that selection
       best.pt            the policy of the best periodic evaluation (success minus collision rate)
 
 `--resume RUN` continues from checkpoint.pt: a killed run loses at most the steps since the last
@@ -29,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from core.io import atomic_write_text
+from core.io import atomic_write_bytes, atomic_write_text
 from core.observation import LAYOUT
 from learn.agents import DDPGAgent, DQNAgent
 from learn.checkpoint import load_checkpoint, restore_rng, rng_state, save_checkpoint
@@ -38,6 +41,7 @@ from learn.evaluate import run_episodes, summarize
 from learn.hindsight import EpisodeTrace, relabel
 from learn.nstep import NStepWindow
 from learn.replay import make_replay
+from learn.selection import candidates, select_policy, snapshot_path
 from sim.episodes import FamilyEpisodes, FixedEpisode, default_scenario
 from sim.scripted import ScriptedReach
 from sim.task import Outcome, RewardConfig, SimToReal, TaskConfig, make_env
@@ -391,6 +395,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
             if counters["global_step"] - counters.get("checkpoint_step", 0) >= cfg.checkpoint_every_steps:
                 counters["checkpoint_step"] = counters["global_step"]
                 checkpoint(out / "checkpoint.pt", with_replay=True)
+                checkpoint(snapshot_path(out, counters["global_step"]), with_replay=False)
             ts = env.reset()
             obs = ts.observation["observation"]
             demo = demonstrator()
@@ -408,9 +413,22 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
             )
 
     checkpoint(out / "checkpoint.pt", with_replay=True)
-    checkpoint(out / "policy.pt", with_replay=False)
+    checkpoint(out / "final.pt", with_replay=False)
     _logs.close()
+    if cfg.select_episodes > 0:
+        pool = candidates(out, out / "final.pt", counters["global_step"], cfg.select_window)
+        select_policy(out, pool, lambda path: validate_snapshot(cfg, path, eval_task), progress)
+    else:
+        atomic_write_bytes(out / "policy.pt", (out / "final.pt").read_bytes())
+        (out / "selection.csv").unlink(missing_ok=True)  # a previous run's, in this folder
     return out
+
+
+def validate_snapshot(cfg: TrainConfig, path: Path, task_config: TaskConfig) -> dict:
+    """A snapshot's deterministic policy on the `select_episodes` validation episodes."""
+    agent, _, _ = load_agent(path)
+    recs = run_episodes(policy_fn(agent), episode_source_for(cfg), cfg.select_episodes, task_config, cfg.select_seed)
+    return summarize(recs)
 
 
 def evaluate_now(

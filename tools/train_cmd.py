@@ -66,6 +66,13 @@ def train_main(argv: list[str]) -> int:
         task = bar.add_task(f"{cfg.algo} {cfg.family}/{cfg.mode} seed {cfg.seed}", total=cfg.total_steps, info="")
 
         def progress(d: dict) -> None:
+            if "selecting" in d:
+                c = d["candidate"]
+                bar.console.print(
+                    f"select {d['selecting']}/{d['of']}: step {c.step:,} success {c.success_rate:.3f} "
+                    f"collision {c.collision_rate:.3f} incomplete {c.incomplete_rate:.3f}"
+                )
+                return
             if "eval" in d:
                 e = d["eval"]
                 bar.console.print(
@@ -86,6 +93,13 @@ def train_main(argv: list[str]) -> int:
         except (CheckpointError, ConfigError, FloatingPointError) as exc:
             print(f"hotstick: {exc}", file=sys.stderr)
             return 2
+    chosen = out / "selection.csv"
+    if chosen.exists():
+        import csv
+
+        with chosen.open() as f:
+            row = next(r for r in csv.DictReader(f) if r["chosen"] == "1")
+        console.print(f"policy.pt is the snapshot of step {int(row['step']):,} ({row['file']}; see selection.csv)")
     console.print(f"done: {out}/policy.pt, logs in {out}")
     return 0
 

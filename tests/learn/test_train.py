@@ -49,7 +49,7 @@ def _weights(path: Path) -> dict[str, torch.Tensor]:
 @pytest.mark.parametrize("algo", ["per-ddpg", "ddpg", "dqn"])
 def test_a_short_run_writes_everything(tmp_path, algo):
     out = train(_cfg(tmp_path, algo=algo))
-    for name in ("config.json", "progress.csv", "eval.csv", "checkpoint.pt", "policy.pt"):
+    for name in ("config.json", "progress.csv", "eval.csv", "checkpoint.pt", "final.pt", "policy.pt"):
         assert (out / name).exists(), name
     ck = load_checkpoint(out / "checkpoint.pt")
     assert ck["counters"]["global_step"] == 500
@@ -190,6 +190,9 @@ def test_config_file_unknown_key_and_bad_values(tmp_path):
         ("collision_penalty = -1.0", "collision_penalty"),
         ("clearance_floor = 0", "clearance_floor"),
         ("line_contact_penalty = -1.0", "line_contact_penalty"),
+        ("select_episodes = -1", "select_episodes"),
+        ("select_window = 0", "select_window"),
+        ("select_episodes = 5\nselect_seed = 10000", "select_seed"),
     ):
         p.write_text(line + "\n")
         with pytest.raises(ConfigError, match=name):
