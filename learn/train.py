@@ -189,7 +189,9 @@ def evaluation_task_for(cfg: TrainConfig) -> TaskConfig:
 
 
 def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
-    """Train and return the run folder. `progress(dict)` is called about once a second."""
+    """Train and return the run folder. `progress(dict)` is called about once a second, after each
+    periodic evaluation ("eval"), for each selection candidate ("selecting") and with the chosen one
+    ("selected")."""
     cfg = validate(apply_preset(cfg))
     out = Path(cfg.out)
     counters = {"global_step": 0, "episode": 0, "updates": 0}
@@ -417,7 +419,9 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
     _logs.close()
     if cfg.select_episodes > 0:
         pool = candidates(out, out / "final.pt", counters["global_step"], cfg.select_window)
-        select_policy(out, pool, lambda path: validate_snapshot(cfg, path, eval_task), progress)
+        best = select_policy(out, pool, lambda path: validate_snapshot(cfg, path, eval_task), progress)
+        if progress:
+            progress({"selected": best})
     else:
         atomic_write_bytes(out / "policy.pt", (out / "final.pt").read_bytes())
         (out / "selection.csv").unlink(missing_ok=True)  # a previous run's, in this folder

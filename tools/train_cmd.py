@@ -73,6 +73,10 @@ def train_main(argv: list[str]) -> int:
                     f"collision {c.collision_rate:.3f} incomplete {c.incomplete_rate:.3f}"
                 )
                 return
+            if "selected" in d:
+                c = d["selected"]
+                bar.console.print(f"policy.pt is the snapshot of step {c.step:,} ({c.path.name}; see selection.csv)")
+                return
             if "eval" in d:
                 e = d["eval"]
                 bar.console.print(
@@ -93,13 +97,6 @@ def train_main(argv: list[str]) -> int:
         except (CheckpointError, ConfigError, FloatingPointError) as exc:
             print(f"hotstick: {exc}", file=sys.stderr)
             return 2
-    chosen = out / "selection.csv"
-    if chosen.exists():
-        import csv
-
-        with chosen.open() as f:
-            row = next(r for r in csv.DictReader(f) if r["chosen"] == "1")
-        console.print(f"policy.pt is the snapshot of step {int(row['step']):,} ({row['file']}; see selection.csv)")
     console.print(f"done: {out}/policy.pt, logs in {out}")
     return 0
 

@@ -57,7 +57,8 @@ def test_the_best_score_is_shipped_ties_to_the_later_step(tmp_path):
 
 def test_a_run_with_selection_ships_its_best_validated_snapshot(tmp_path):
     cfg = _cfg(tmp_path, total_steps=600, checkpoint_every_steps=100, select_episodes=3, select_window=0.6)
-    out = train(cfg)
+    seen = []
+    out = train(cfg, progress=seen.append)
     steps = list(snapshots(out))
     assert len(steps) >= 4 and all(not load_checkpoint(snapshot_path(out, s))["replay"] for s in steps)
     with (out / "selection.csv").open() as f:
@@ -68,6 +69,7 @@ def test_a_run_with_selection_ships_its_best_validated_snapshot(tmp_path):
     assert len(chosen) == 1 and float(chosen[0]["score"]) == max(float(r["score"]) for r in rows)
     source = out / "final.pt" if chosen[0]["file"] == "final.pt" else out / "snapshots" / chosen[0]["file"]
     assert (out / "policy.pt").read_bytes() == source.read_bytes()
+    assert seen[-1]["selected"].step == int(chosen[0]["step"])  # what the CLI reports
 
     # Without selection the same folder ships the last network, and the old table goes.
     out = train(dataclasses.replace(cfg, select_episodes=0))
