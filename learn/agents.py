@@ -62,6 +62,7 @@ class DDPGAgent:
         tau: float,
         noise_std: float,
         twin_critics: bool = False,
+        critic_layer_norm: bool = False,
         target_noise: float = 0.0,
         target_noise_clip: float = 0.5,
         policy_delay: int = 1,
@@ -83,9 +84,9 @@ class DDPGAgent:
             clearance_slowdown_m=clearance_slowdown_m,
             clearance_floor=clearance_floor,
         )
-        self.critic = Critic(obs_size, hidden)
+        self.critic = Critic(obs_size, hidden, layer_norm=critic_layer_norm)
         self.critic.norm = self.actor.norm  # one set of observation statistics, shared
-        self.critic2 = Critic(obs_size, hidden) if twin_critics else None
+        self.critic2 = Critic(obs_size, hidden, layer_norm=critic_layer_norm) if twin_critics else None
         if self.critic2 is not None:
             self.critic2.norm = self.actor.norm
         self.actor_target = copy.deepcopy(self.actor)

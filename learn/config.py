@@ -143,6 +143,10 @@ class TrainConfig:
     twin_critics: bool = True
     """TD target from the smaller of two target critics (TD3's fix for overestimation: plain DDPG's critic
     diverged on this task). The paper preset turns it off."""
+    critic_layer_norm: bool = False
+    """A LayerNorm before each hidden ReLU of the critics (as RLPD, Ball et al. 2023): it bounds how
+    far a critic's values can run away on actions the buffer never holds. The actor, and so the
+    export, is unchanged."""
     target_noise: float = 0.2
     """Std of clipped noise on the target action (target policy smoothing); 0 in the paper preset."""
     policy_delay: int = 2

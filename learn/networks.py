@@ -42,11 +42,14 @@ class ObservationNormalizer(nn.Module):
         return torch.clamp((obs - self.mean) / torch.sqrt(self.var + 1e-8), -CLIP_STD, CLIP_STD)
 
 
-def mlp(sizes: list[int], out_act: nn.Module | None = None) -> nn.Sequential:
+def mlp(sizes: list[int], out_act: nn.Module | None = None, layer_norm: bool = False) -> nn.Sequential:
+    """Linear layers with ReLU between them; with `layer_norm`, a LayerNorm before each ReLU."""
     layers: list[nn.Module] = []
     for i in range(len(sizes) - 1):
         layers.append(nn.Linear(sizes[i], sizes[i + 1]))
         if i < len(sizes) - 2:
+            if layer_norm:
+                layers.append(nn.LayerNorm(sizes[i + 1]))
             layers.append(nn.ReLU())
     if out_act is not None:
         layers.append(out_act)
@@ -122,10 +125,10 @@ class Actor(nn.Module):
 class Critic(nn.Module):
     """Q(s, a) for normalized actions; shares the actor's observation statistics (copied in)."""
 
-    def __init__(self, obs_size: int, hidden: tuple[int, ...], n_joints: int = 6) -> None:
+    def __init__(self, obs_size: int, hidden: tuple[int, ...], n_joints: int = 6, layer_norm: bool = False) -> None:
         super().__init__()
         self.norm = ObservationNormalizer(obs_size)
-        self.net = mlp([obs_size + n_joints, *hidden, 1])
+        self.net = mlp([obs_size + n_joints, *hidden, 1], layer_norm=layer_norm)
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return self.net(torch.cat([self.norm(obs), action], dim=-1)).squeeze(-1)

@@ -77,6 +77,7 @@ def make_agent(cfg: TrainConfig, n: int = LAYOUT.size):
         cfg.tau,
         cfg.exploration_noise,
         twin_critics=cfg.twin_critics,
+        critic_layer_norm=cfg.critic_layer_norm,
         target_noise=cfg.target_noise,
         policy_delay=cfg.policy_delay,
         bc_weight=cfg.demo_bc_weight,

@@ -251,3 +251,24 @@ def test_the_smoothness_term_brings_the_commands_of_successive_states_together()
         stats, _ = agent.update(buf.sample(64, rng))
     assert before > 0.01 and gap(agent) < 0.1 * before
     assert stats["action_smoothness"] < 0.1 * before
+
+
+def test_critic_layer_norm_normalizes_the_critics_hidden_layers_and_leaves_the_actor_alone():
+    torch.manual_seed(0)
+    plain = DDPGAgent(4, (32, 32), 1e-3, 1e-3, 0.9, 0.01, 0.1, twin_critics=True)
+    torch.manual_seed(0)
+    agent = DDPGAgent(4, (32, 32), 1e-3, 1e-3, 0.9, 0.01, 0.1, twin_critics=True, critic_layer_norm=True)
+    for critic in (agent.critic, agent.critic2, agent.critic_target, agent.critic2_target):
+        assert sum(isinstance(m, torch.nn.LayerNorm) for m in critic.net) == 2
+    assert not any(isinstance(m, torch.nn.LayerNorm) for m in agent.actor.modules())
+    assert agent.actor.state_dict().keys() == plain.actor.state_dict().keys()  # the export is unchanged
+    # Whatever the scale of the input, each hidden layer reaches its ReLU at zero mean and unit spread.
+    seen = []
+    agent.critic.net[1].register_forward_hook(lambda _m, _i, out: seen.append(out.detach()))
+    agent.critic(torch.randn(64, 4) * 100.0, torch.randn(64, 6))
+    assert torch.allclose(seen[0].mean(-1), torch.zeros(64), atol=1e-4)
+    assert torch.allclose(seen[0].std(-1, unbiased=False), torch.ones(64), atol=1e-2)
+    buf, rng = _replay_with_next(lambda o: o)
+    for _ in range(20):
+        stats, td = agent.update(buf.sample(32, rng))
+    assert np.isfinite(td).all() and np.isfinite(stats["critic_loss"])
