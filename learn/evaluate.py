@@ -7,6 +7,7 @@ as the paper's tables in markdown; and for the collisions, what touched what and
 
 from __future__ import annotations
 
+import itertools
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -32,10 +33,15 @@ class EpisodeRecord:
     """For a collision: "robot part / what it touched" (`LiveLineReach.hit`), when known."""
     line_contact_steps: int = 0
     """Steps with the tool on its target conductor before the target (`LiveLineReach.line_contact_steps`)."""
+    start_clearance_m: float = float("inf")
+    """How near the start pose is to a hazard the policy can steer clear of (`sim.task.nearest_hazard_m`)."""
 
 
 STEP_BINS = ((1, 10), (11, 30), (31, None))
 """Control steps into the episode at which collisions are counted (the early ones are start poses)."""
+START_CLEARANCE_BINS_M = (0.0, 0.05, 0.1, 0.2)
+"""Lower edges of the start-clearance bins of the report: half the paper family's start poses sit
+within 0.1 m of a post or the ground, and most collisions come from those."""
 
 
 def run_episodes(
@@ -66,6 +72,7 @@ def run_episodes(
                 float(task.min_obstacle_m),
                 " / ".join(task.hit) if task.hit else None,
                 int(task.line_contact_steps),
+                float(task.start_clearance_m),
             )
         )
         if progress:
@@ -100,6 +107,7 @@ def summarize(recs: list[EpisodeRecord]) -> dict:
         "min_clearance_m": float(min(margins)) if margins else float(min(r.min_obstacle_m for r in recs)),
         "min_obstacle_distance_m": float(min(r.min_obstacle_m for r in recs)) if recs else 0.0,
         "collisions": _collisions(recs),
+        "by_start_clearance": _by_start_clearance(recs),
         # Allowed, but behind the safety layer a tool held by the line becomes a tracking stop.
         "line_contact_rate": sum(r.line_contact_steps > 0 for r in recs) / max(1, len(recs)),
     }
@@ -114,6 +122,17 @@ def _collisions(recs: list[EpisodeRecord]) -> dict:
         name = f"{lo}-{hi}" if hi else f"{lo}+"
         by_step[name] = sum(lo <= r.steps and (hi is None or r.steps <= hi) for r in hits)
     return {"by_contact": dict(Counter(r.hit for r in hits).most_common()), "by_step": by_step}
+
+
+def _by_start_clearance(recs: list[EpisodeRecord]) -> dict:
+    """Rates by how near the start pose is to a hazard, keyed "lo-hi" in metres (the last "lo+")."""
+    out = {}
+    for lo, hi in itertools.pairwise((*START_CLEARANCE_BINS_M, None)):
+        name = f"{lo:g}-{hi:g}" if hi is not None else f"{lo:g}+"
+        # The first bin has no lower edge: a start inside a hazard cannot be drawn, but counts there if given.
+        above = [r for r in recs if lo == 0.0 or r.start_clearance_m >= lo]
+        out[name] = _rates([r for r in above if hi is None or r.start_clearance_m < hi])
+    return out
 
 
 def markdown_table(summary: dict, title: str = "") -> str:
@@ -145,6 +164,14 @@ def markdown_table(summary: dict, title: str = "") -> str:
         top = ", ".join(f"{pair} {n}" for pair, n in list(hits["by_contact"].items())[:5])
         steps = ", ".join(f"{name}: {n}" for name, n in hits["by_step"].items())
         lines.append(f"collisions by contact: {top}; by step: {steps}")
+    starts = summary.get("by_start_clearance", {})
+    if starts:
+        parts = [
+            f"{name} m: {s['episodes']} episodes, {100 * s['collision_rate']:.1f} % collision"
+            for name, s in starts.items()
+            if s["episodes"]
+        ]
+        lines.append("by start clearance: " + "; ".join(parts))
     if summary.get("line_contact_rate"):
         lines.append(
             f"tool on its target conductor before the target in {100 * summary['line_contact_rate']:.1f} % of episodes"

@@ -23,7 +23,7 @@ from dm_control.suite import base
 from dm_env import specs
 
 from core.kinematics import Kinematics
-from core.observation import LAYOUT, N_ARM, ObservationBuilder
+from core.observation import LAYOUT, N_ARM, Clearances, ObservationBuilder
 from core.robot import DDQ_MAX_RAD_S2, DQ_MAX_RAD_S, DRIVE_POSITION_GAIN_PER_S, N_JOINTS, RobotDescription
 from core.scenario import Episode, Scenario
 from core.scene import SceneGeometry
@@ -110,6 +110,14 @@ class TaskConfig:
     0.2 rad/s change around in one step, the jerk limits take 0.14 s."""
     sim2real: SimToReal = field(default_factory=SimToReal)
     reward: RewardConfig = field(default_factory=RewardConfig)
+
+
+def nearest_hazard_m(clear: Clearances) -> float:
+    """The nearest hazard the policy can do something about: the MAD of the conductors, obstacles,
+    and the ground for the links past the elbow (the shoulder and upper arm always sit near it)."""
+    od = clear.obstacle_distance_m
+    near_obstacle = np.where(clear.ground_distance_m[:N_ARM] <= od[:N_ARM] + 1e-12, np.inf, od[:N_ARM])
+    return min(clear.min_conductor_margin_m, float(near_obstacle.min()), float(clear.ground_distance_m[2:N_ARM].min()))
 
 
 class LiveLineReach(base.Task):
@@ -235,6 +243,8 @@ class LiveLineReach(base.Task):
         self._prev_distance = None
         self.min_margin_m = np.inf
         self.min_obstacle_m = np.inf
+        self.start_clearance_m = np.inf
+        """`nearest_hazard_m` of the start pose (set by the first `_evaluate`)."""
         self._evaluate(physics)
         self._prev_distance = self.tip_distance_m
 
@@ -327,17 +337,14 @@ class LiveLineReach(base.Task):
             outcome = Outcome.INCOMPLETE
         if self._prev_distance is None:
             self.outcome = outcome
+            self.start_clearance_m = nearest_hazard_m(clear)
             return
         pressing = self.line_contact and outcome != Outcome.SUCCESS
         self.line_contact_steps += pressing
         rc = self.config.reward
         reward = rc.progress * (self._prev_distance - self.tip_distance_m) - rc.time
         band = rc.near_band_m
-        # The nearest hazard the policy can do something about: conductors, obstacles, and the
-        # ground for the links past the elbow (the shoulder and upper arm always sit near it).
-        od = clear.obstacle_distance_m
-        near_obstacle = np.where(clear.ground_distance_m[:N_ARM] <= od[:N_ARM] + 1e-12, np.inf, od[:N_ARM])
-        nearest = min(margin, float(near_obstacle.min()), float(clear.ground_distance_m[2:N_ARM].min()))
+        nearest = nearest_hazard_m(clear)
         reward -= rc.near_clearance * min(1.0, max(0.0, (band - nearest) / band))
         reward -= rc.line_contact * pressing
         if outcome == Outcome.SUCCESS:

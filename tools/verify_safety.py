@@ -704,6 +704,7 @@ def safe_evaluate(
                 c.min_clearance_m,
                 c.min_clearance_m,
                 line_contact_steps=int(task.line_contact_steps),  # judged by the task at each control step
+                start_clearance_m=float(task.start_clearance_m),
             )
         )
     return records

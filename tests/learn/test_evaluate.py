@@ -1,8 +1,8 @@
 import numpy as np
 
-from learn.evaluate import markdown_table, run_episodes, summarize
+from learn.evaluate import EpisodeRecord, markdown_table, run_episodes, summarize
 from sim.episodes import FixedEpisode, default_scenario
-from sim.task import NO_RANDOMIZATION, TaskConfig
+from sim.task import NO_RANDOMIZATION, Outcome, TaskConfig
 
 
 def test_collisions_are_reported_by_contact_and_by_step():
@@ -35,3 +35,25 @@ def test_the_tool_pressed_on_its_line_is_reported():
     s = summarize(pressed + idle)
     assert s["line_contact_rate"] == 0.5
     assert "tool on its target conductor before the target in 50.0 % of episodes" in markdown_table(s)
+
+
+def test_rates_are_reported_by_how_near_the_start_pose_is_to_a_hazard():
+    def rec(start_m, outcome):
+        return EpisodeRecord(outcome, 1, 0.0, 20, np.inf, 0.1, start_clearance_m=start_m)
+
+    recs = [
+        rec(0.01, Outcome.COLLISION),
+        rec(0.03, Outcome.SUCCESS),
+        rec(0.07, Outcome.CLEARANCE),
+        rec(0.15, Outcome.INCOMPLETE),
+        rec(0.5, Outcome.SUCCESS),
+        rec(0.2, Outcome.SUCCESS),
+    ]
+    bins = summarize(recs)["by_start_clearance"]
+    assert list(bins) == ["0-0.05", "0.05-0.1", "0.1-0.2", "0.2+"]
+    assert [b["episodes"] for b in bins.values()] == [2, 1, 1, 2]
+    assert bins["0-0.05"]["collision_rate"] == 0.5 and bins["0.05-0.1"]["collision_rate"] == 1.0
+    assert bins["0.1-0.2"]["incomplete_rate"] == 1.0 and bins["0.2+"]["success_rate"] == 1.0
+    assert "by start clearance: 0-0.05 m: 2 episodes, 50.0 % collision; 0.05-0.1 m: 1 episodes" in markdown_table(
+        summarize(recs)
+    )

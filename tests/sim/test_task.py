@@ -302,3 +302,16 @@ def test_the_tool_on_its_line_short_of_the_target_is_counted_and_costs_what_the_
     np.testing.assert_allclose(r0 - r1, 1.5 * p0, atol=1e-9)  # the weight per step on the line, nothing else
     env.reset()
     assert env.task.line_contact_steps == 0 and not env.task.line_contact
+
+
+def test_the_start_clearance_is_the_start_poses_and_stays_so():
+    env = make_env(FixedEpisode(default_scenario("paper"), 0), TaskConfig(sim2real=NO_RANDOMIZATION), seed=0)
+    obs = env.reset().observation["observation"]
+    start = env.task.start_clearance_m
+    # The arm past the elbow against posts and ground, as the observation sees it, is among what it watches.
+    assert 0.0 < start <= float(obs[SLICES["obstacle_distance_m"]][2:7].min()) + 1e-9
+    down = np.array([0.0, 1.0, 0.0, 0.0, 0.0, 0.0])  # the arm falls forward onto a post
+    ts = env.step(down)
+    while not ts.last():
+        ts = env.step(down)
+    assert env.task.outcome == Outcome.COLLISION and env.task.start_clearance_m == start
