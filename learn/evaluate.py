@@ -7,6 +7,7 @@ as the paper's tables in markdown; and for the collisions, what touched what and
 
 from __future__ import annotations
 
+import bisect
 import itertools
 from collections import Counter
 from collections.abc import Callable
@@ -126,13 +127,12 @@ def _collisions(recs: list[EpisodeRecord]) -> dict:
 
 def _by_start_clearance(recs: list[EpisodeRecord]) -> dict:
     """Rates by how near the start pose is to a hazard, keyed "lo-hi" in metres (the last "lo+")."""
-    out = {}
-    for lo, hi in itertools.pairwise((*START_CLEARANCE_BINS_M, None)):
-        name = f"{lo:g}-{hi:g}" if hi is not None else f"{lo:g}+"
-        # The first bin has no lower edge: a start inside a hazard cannot be drawn, but counts there if given.
-        above = [r for r in recs if lo == 0.0 or r.start_clearance_m >= lo]
-        out[name] = _rates([r for r in above if hi is None or r.start_clearance_m < hi])
-    return out
+    edges = START_CLEARANCE_BINS_M
+    names = [f"{lo:g}-{hi:g}" for lo, hi in itertools.pairwise(edges)] + [f"{edges[-1]:g}+"]
+    binned: list[list[EpisodeRecord]] = [[] for _ in names]
+    for r in recs:  # by the upper edges: anything below the second edge lands in the first bin
+        binned[bisect.bisect_right(edges[1:], r.start_clearance_m)].append(r)
+    return {name: _rates(b) for name, b in zip(names, binned)}
 
 
 def markdown_table(summary: dict, title: str = "") -> str:
