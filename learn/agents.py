@@ -74,7 +74,10 @@ class DDPGAgent:
         approach_floor: float = 0.2,
         clearance_slowdown_m: float = 0.0,
         clearance_floor: float = 0.3,
+        deployed_actor: str = "online",
     ) -> None:
+        if deployed_actor not in ("online", "target"):
+            raise ValueError(f"deployed_actor = {deployed_actor!r}: must be 'online' or 'target'")
         self.actor = Actor(
             obs_size,
             hidden,
@@ -106,6 +109,8 @@ class DDPGAgent:
         self.action_l2, self.action_smoothness = action_l2, action_smoothness
         self.n_updates = 0
         """Critic updates so far: the phase of the actor's delayed updates (set on resume)."""
+        self.deployed_actor = deployed_actor
+        """Which actor acts when not exploring and is exported: the online one, or its Polyak average."""
 
     def observe(self, obs: np.ndarray) -> None:
         """Update the observation statistics from a batch of raw observations (targets follow in
@@ -114,10 +119,10 @@ class DDPGAgent:
 
     @torch.inference_mode()
     def act(self, obs: np.ndarray, rng: np.random.Generator, explore: bool) -> np.ndarray:
-        a = self.actor.normalized(_t(obs)[None])[0].numpy()
+        """The online actor's action with exploration noise, or the deployed policy's without."""
         if explore:
-            return self.explore(obs, a, rng)
-        return a
+            return self.explore(obs, self.actor.normalized(_t(obs)[None])[0].numpy(), rng)
+        return self.policy.normalized(_t(obs)[None])[0].numpy()
 
     @torch.inference_mode()
     def explore(self, obs: np.ndarray, action: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -207,8 +212,8 @@ class DDPGAgent:
 
     @property
     def policy(self) -> torch.nn.Module:
-        """The module an export takes: raw observation -> rad/s."""
-        return self.actor
+        """The module evaluation runs and an export takes: raw observation -> rad/s."""
+        return self.actor_target if self.deployed_actor == "target" else self.actor
 
 
 class DQNAgent:

@@ -132,6 +132,13 @@ class TrainConfig:
     """Discount. The paper's 0.99 over 2000-step episodes; ours last 200 steps at 20 Hz, 0.98 ~ a 2.5 s horizon."""
     tau: float = 0.005
     """Soft target update rate."""
+    deployed_actor: Literal["online", "target"] = "online"
+    """The actor that evaluation runs and `hotstick export` writes (DDPG): `online`, the last iterate
+    of training, or `target`, its Polyak average with `tau` (about the last 200 actor updates, 800
+    environment steps). Training is the same either way. Scored both ways on the same 1,000 held-out
+    episodes, online against target: session 16's paper seed 1, 91.9 / 3.3 / 4.8 % and 93.6 / 3.9 /
+    2.5 %; paper seed 2, 92.9 / 3.6 / 3.5 % and 94.4 / 2.8 / 2.8 %; liveline seed 1, 87.6 / 10.0 /
+    2.4 % and 86.0 / 11.5 / 2.5 %. Not a gain on both families, so `online` stays the default."""
     actor_lr: float = 3e-4
     """Actor learning rate (the paper's 1e-3 oscillates here; 3e-4 is DDPG's common choice)."""
     critic_lr: float = 1e-3
@@ -201,6 +208,7 @@ PAPER_PRESET: dict[str, Any] = {
     "action_l2": 0.0,
     "collision_penalty": 10.0,
     "near_clearance_penalty": 0.2,
+    "deployed_actor": "online",
 }
 
 
@@ -304,6 +312,7 @@ BEFORE_THE_OPTION: dict[str, Any] = {
     "line_contact_penalty": 0.0,
     "clearance_slowdown_m": 0.0,
     "select_episodes": 0,
+    "deployed_actor": "online",
 }
 """What a run recorded before an option existed trained with: a resumed or evaluated run keeps it
 instead of taking a default that changed since (the reward, hindsight and the command delay did)."""

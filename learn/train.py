@@ -88,6 +88,7 @@ def make_agent(cfg: TrainConfig, n: int = LAYOUT.size):
         approach_floor=cfg.approach_floor,
         clearance_slowdown_m=cfg.clearance_slowdown_m,
         clearance_floor=cfg.clearance_floor,
+        deployed_actor=cfg.deployed_actor,
     )
 
 

@@ -272,3 +272,24 @@ def test_critic_layer_norm_normalizes_the_critics_hidden_layers_and_leaves_the_a
     for _ in range(20):
         stats, td = agent.update(buf.sample(32, rng))
     assert np.isfinite(td).all() and np.isfinite(stats["critic_loss"])
+
+
+def test_the_deployed_actor_is_the_target_when_asked_and_exploration_stays_online():
+    torch.manual_seed(0)
+    agent = DDPGAgent(4, (32, 32), 1e-3, 1e-3, 0.9, 0.01, noise_std=0.0, deployed_actor="target")
+    buf, rng = _buffer(obs=4)
+    for _ in range(50):
+        agent.update(buf.sample(32, rng))
+    obs = np.asarray(buf.storage.data["obs"][0])
+    with torch.no_grad():
+        online = agent.actor.normalized(torch.as_tensor(obs)[None])[0].numpy()
+        target = agent.actor_target.normalized(torch.as_tensor(obs)[None])[0].numpy()
+    assert np.abs(online - target).max() > 1e-4  # 50 updates at tau 0.01 leave the average behind
+    assert agent.policy is agent.actor_target  # what an export takes
+    np.testing.assert_allclose(agent.act(obs, rng, explore=False), target, atol=1e-6)
+    np.testing.assert_allclose(agent.act(obs, rng, explore=True), online, atol=1e-6)  # noise 0: the online actor
+    agent.deployed_actor = "online"
+    assert agent.policy is agent.actor
+    np.testing.assert_allclose(agent.act(obs, rng, explore=False), online, atol=1e-6)
+    with pytest.raises(ValueError, match="deployed_actor"):
+        DDPGAgent(4, (32,), 1e-3, 1e-3, 0.9, 0.01, 0.1, deployed_actor="average")

@@ -17,7 +17,7 @@ from learn.config import (
     load_config_file,
     to_jsonable,
 )
-from learn.train import evaluation_task_for, task_config_for, train
+from learn.train import evaluation_task_for, make_agent, task_config_for, train
 from sim.task import RewardConfig, SimToReal
 from tools.cli import main
 
@@ -226,6 +226,10 @@ def test_a_recorded_config_keeps_what_it_trained_with_before_an_option_existed()
         del recorded[name]
     cfg = from_jsonable(recorded)
     assert cfg.seed == 4 and (cfg.her_k, cfg.collision_penalty, cfg.action_delay_steps) == (0, 10.0, 1)
+    assert make_agent(cfg).deployed_actor == "online"  # a run from before the option shipped its online actor
+    averaged = make_agent(TrainConfig(deployed_actor="target"))
+    assert averaged.policy is averaged.actor_target  # the option reaches the agent evaluation and export use
+    assert apply_preset(TrainConfig(preset="paper")).deployed_actor == "online"  # the paper's DDPG
     assert task_config_for(cfg).reward == RewardConfig()  # a resumed pre-session-12 run keeps its reward
     assert from_jsonable(to_jsonable(TrainConfig())) == TrainConfig()  # a config that names them keeps them
 
