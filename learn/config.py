@@ -55,13 +55,15 @@ class TrainConfig:
     tolerance instead of entering it (session 7's paper run). 0.2 is what both shipped policies use."""
     approach_floor: float = 0.2
     """The fraction of the largest command left at the target itself (with `approach_slowdown_m`)."""
-    clearance_slowdown_m: float = 0.0
+    clearance_slowdown_m: float = 0.2
     """Speed and separation inside the actor (as ISO/TS 15066 limits a robot's speed by its distance to
     a person): within this clearance of the nearest hazard the largest command shrinks linearly, to
     `clearance_floor` of the cap at contact (or at the MAD). The hazards are the observation's own:
     obstacles and the ground for the elbow onward and the tool, the MAD for the conductive arm. At half
     speed a jerk-limited stop of the shoulder takes ~0.2 m at the wrist, more than the 10 cm at which
-    half the paper family's start poses sit from a post. 0 turns it off."""
+    half the paper family's start poses sit from a post. 0.2 (default since session 17) with
+    `n_step` 3: paper, 3 seeds, 84.5 -> 89.1 % success and 11.3 -> 6.4 % collision (session 15, last
+    networks); liveline, seed 1, 84.5 -> 87.6 % and 14.1 -> 10.0 % (session 16). 0 turns it off."""
     clearance_floor: float = 0.3
     """The fraction of the cap left at zero clearance (with `clearance_slowdown_m`)."""
     total_steps: int = 400_000
@@ -101,10 +103,12 @@ class TrainConfig:
     in the episode as its target. The session-10 paper policies' incomplete episodes came within 5-9 cm
     of the 5 cm tolerance and left again; with 2 (default since session 11) the incomplete rate fell to
     about 1 % of training episodes. 0 turns it off; the buffer fills (1 + her_k) times as fast."""
-    n_step: int = 1
+    n_step: int = 3
     """Steps per replayed transition (`learn.nstep`): the critic's target sums this many rewards
     before it bootstraps with gamma^n, so a penalty reaches the states that led to it sooner; the
-    hindsight copies are n-step under their own targets. 1 is the one-step target of the paper."""
+    hindsight copies are n-step under their own targets. 3 (default since session 17, with
+    `clearance_slowdown_m`, which alone left 10 % of paper episodes short of the target); 1 is the
+    one-step target of the paper."""
     collision_penalty: float = 30.0
     """Training reward: the one-off penalty on a contact or a clearance breach (the task's
     `RewardConfig.collision`, 10). With 30 and `near_clearance_penalty` 1.0 (default since session 12)
@@ -117,10 +121,12 @@ class TrainConfig:
     approach distance and beyond obstacles (`RewardConfig.near_clearance`, 0.2), growing linearly
     from the band's edge: the dense signal that a link is closing on a post before it touches. At 1.0
     a step at full depth costs what 10 cm of progress toward the target earns."""
-    line_contact_penalty: float = 0.0
+    line_contact_penalty: float = 1.0
     """Training reward: the per-step penalty while the tool touches its target conductor short of the
     target (`RewardConfig.line_contact`, 0). The task allows the contact; behind the safety layer
-    the arm held by the line lags its setpoints and the layer stops it (tracking error)."""
+    the arm held by the line lags its setpoints and the layer stops it (tracking error). 1.0 (default
+    since session 17) is what the liveline policies shipped since session 13 trained with; the paper
+    family has no conductor, so it never applies there."""
     buffer_size: int = 200_000
     """Replay capacity in transitions (the paper's 2e5)."""
     batch_size: int = 128
@@ -209,6 +215,9 @@ PAPER_PRESET: dict[str, Any] = {
     "collision_penalty": 10.0,
     "near_clearance_penalty": 0.2,
     "deployed_actor": "online",
+    "n_step": 1,
+    "clearance_slowdown_m": 0.0,
+    "line_contact_penalty": 0.0,
 }
 
 

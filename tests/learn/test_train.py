@@ -54,11 +54,13 @@ def test_a_short_run_writes_everything(tmp_path, algo):
     ck = load_checkpoint(out / "checkpoint.pt")
     assert ck["counters"]["global_step"] == 500
     assert ck["counters"]["updates"] == 500 - 200 + 1  # one per step from learning_starts on
-    # Every step, and her_k hindsight copies of each step of every finished episode.
+    # Every step, less the last n_step - 1 of the unfinished episode (still in the n-step window), and
+    # her_k hindsight copies of each step of every finished episode.
     with (out / "progress.csv").open() as f:
         finished = sum(int(r["length"]) for r in csv.DictReader(f))
-    assert 0 < finished <= 500 and ck["replay"]["storage/size"] == 500 + ck["config"]["her_k"] * finished
-    assert ck["config"]["her_k"] == 2
+    pending = min(ck["config"]["n_step"] - 1, 500 - finished)
+    assert 0 < finished <= 500 and ck["replay"]["storage/size"] == 500 - pending + ck["config"]["her_k"] * finished
+    assert (ck["config"]["her_k"], ck["config"]["n_step"]) == (2, 3)
 
 
 def test_an_n_step_run_replays_every_step_once_with_its_span(tmp_path):
@@ -229,7 +231,8 @@ def test_a_recorded_config_keeps_what_it_trained_with_before_an_option_existed()
     assert make_agent(cfg).deployed_actor == "online"  # a run from before the option shipped its online actor
     averaged = make_agent(TrainConfig(deployed_actor="target"))
     assert averaged.policy is averaged.actor_target  # the option reaches the agent evaluation and export use
-    assert apply_preset(TrainConfig(preset="paper")).deployed_actor == "online"  # the paper's DDPG
+    paper = apply_preset(TrainConfig(preset="paper"))
+    assert (paper.deployed_actor, paper.n_step, paper.clearance_slowdown_m) == ("online", 1, 0.0)  # the paper's DDPG
     assert task_config_for(cfg).reward == RewardConfig()  # a resumed pre-session-12 run keeps its reward
     assert from_jsonable(to_jsonable(TrainConfig())) == TrainConfig()  # a config that names them keeps them
 
