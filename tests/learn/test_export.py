@@ -89,11 +89,22 @@ def test_cli_export_from_a_run(tmp_path):
         buffer_size=1000,
         eval_every_episodes=10**6,
     )
-    out = train(dataclasses.replace(cfg))
+    out = train(dataclasses.replace(cfg, deployed_actor="target"))
     assert (
         main(["export", "--checkpoint", str(out), "--out", str(tmp_path / "x.onnx"), "--parity-observations", "500"])
         == 0
     )
+    # The artifact is the actor the run deploys: here the Polyak-averaged target, not the online actor.
+    from deploy.onnx_policy import OnnxPolicy
+    from learn.train import load_agent
+
+    agent, _, _ = load_agent(out / "policy.pt")
+    obs = record_observations("paper", "random", 20, 0, lambda o: np.zeros(6))
+    onnx = np.stack([OnnxPolicy(tmp_path / "x.onnx").infer(o).action_rad_s for o in obs])
+    with torch.no_grad():
+        target, online = (m(torch.as_tensor(obs)).numpy() for m in (agent.actor_target, agent.actor))
+    np.testing.assert_allclose(onnx, target, atol=1e-4)
+    assert np.abs(onnx - online).max() > 1e-3
     assert (tmp_path / "x.onnx").stat().st_size < 5 * 2**20
     assert main(["export", "--checkpoint", str(tmp_path / "nope.pt"), "--out", str(tmp_path / "y.onnx")]) == 2
     assert not (tmp_path / "y.onnx").exists()
