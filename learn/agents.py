@@ -18,6 +18,7 @@ TD errors y - Q returned so the buffer can update priorities. PER-DDPG is DDPG w
 from __future__ import annotations
 
 import copy
+from typing import Literal
 
 import numpy as np
 import torch
@@ -74,7 +75,7 @@ class DDPGAgent:
         approach_floor: float = 0.2,
         clearance_slowdown_m: float = 0.0,
         clearance_floor: float = 0.3,
-        deployed_actor: str = "online",
+        deployed_actor: Literal["online", "target"] = "online",
     ) -> None:
         if deployed_actor not in ("online", "target"):
             raise ValueError(f"deployed_actor = {deployed_actor!r}: must be 'online' or 'target'")
