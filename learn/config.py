@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import tomllib
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -252,6 +253,10 @@ def validate(cfg: TrainConfig) -> TrainConfig:
     """Refuse values that cannot train, naming the field."""
     if cfg.algo not in ALGOS:
         raise ConfigError(f"algo = {cfg.algo!r}: must be one of {', '.join(ALGOS)}")
+    for name, hint in typing.get_type_hints(TrainConfig).items():  # a TOML file can name any string
+        allowed = typing.get_args(hint) if typing.get_origin(hint) is Literal else ()
+        if allowed and getattr(cfg, name) not in allowed:
+            raise ConfigError(f"{name} = {getattr(cfg, name)!r}: must be one of {', '.join(map(repr, allowed))}")
     for name in ("total_steps", "buffer_size", "batch_size", "eval_episodes", "checkpoint_every_steps"):
         if getattr(cfg, name) < 1:
             raise ConfigError(f"{name} = {getattr(cfg, name)}: must be at least 1")

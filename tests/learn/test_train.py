@@ -195,6 +195,8 @@ def test_config_file_unknown_key_and_bad_values(tmp_path):
         ("select_episodes = -1", "select_episodes"),
         ("select_window = 0", "select_window"),
         ("select_episodes = 5\nselect_seed = 10000", "select_seed"),
+        ('deployed_actor = "average"', "deployed_actor"),
+        ('family = "transmission"', "family"),
     ):
         p.write_text(line + "\n")
         with pytest.raises(ConfigError, match=name):
