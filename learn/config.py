@@ -80,10 +80,12 @@ class TrainConfig:
     thirds of its episodes succeed), so the buffer holds both reaches and collisions from the first
     update; uniform random actions almost never reach a target. 0 in the paper preset; DQN (discrete
     actions) always warms up at random."""
-    demo_bc_weight: float = 0.4
+    demo_bc_weight: float = 0.0
     """Weight of the Q-filtered behaviour-cloning term toward the demonstrations, times mean |Q|
     (TD3+BC's alpha = 2.5 is a weight of 0.4); the demonstrations are kept apart for the whole run.
-    0 turns it off."""
+    0 (default since session 17; every shipped paper policy trained without it) turns it
+    off, and the demonstrations are then only the first `demo_steps` of the replay. Liveline, seed 1,
+    with the 1M buffer: 92.5 / 6.6 / 0.9 % at 0.4, 93.9 / 5.8 / 0.3 % at 0 (1,000 held-out episodes)."""
     demo_batch_size: int = 64
     """Demonstration transitions per actor update for that term."""
     action_l2: float = 0.5
@@ -128,8 +130,12 @@ class TrainConfig:
     the arm held by the line lags its setpoints and the layer stops it (tracking error). 1.0 (default
     since session 17) is what the liveline policies shipped since session 13 trained with; the paper
     family has no conductor, so it never applies there."""
-    buffer_size: int = 200_000
-    """Replay capacity in transitions (the paper's 2e5)."""
+    buffer_size: int = 1_000_000
+    """Replay capacity in transitions. The paper's 2e5 (its preset) holds only the last ~67,000 steps
+    of a run with two hindsight copies of each, so the rare collisions of a policy that mostly succeeds
+    leave it within a few hundred episodes. 1e6 (default since session 17) keeps all of a 400k-step run
+    (about 1.2 GB of memory, checkpoints of ~0.8 GB): paper, 3 seeds, 89.1 -> 93.1 % success and 6.4 ->
+    3.3 % collision; liveline, seed 1, 87.6 -> 92.5 % and 10.0 -> 6.6 %."""
     batch_size: int = 128
     """Transitions per update. The paper uses 64; 128 gives steadier critic targets for ~1.6x the CPU time."""
     updates_per_step: float = 0.5
@@ -144,8 +150,10 @@ class TrainConfig:
     of training, or `target`, its Polyak average with `tau` (about the last 200 actor updates, 800
     environment steps). Training is the same either way. Scored both ways on the same 1,000 held-out
     episodes, online against target: session 16's paper seed 1, 91.9 / 3.3 / 4.8 % and 93.6 / 3.9 /
-    2.5 %; paper seed 2, 92.9 / 3.6 / 3.5 % and 94.4 / 2.8 / 2.8 %; liveline seed 1, 87.6 / 10.0 /
-    2.4 % and 86.0 / 11.5 / 2.5 %. Not a gain on both families, so `online` stays the default."""
+    2.5 %; paper seed 2, 92.9 / 3.6 / 3.5 % and 94.4 / 2.8 / 2.8 %; liveline seed 1 (session 16's,
+    200k buffer), 87.6 / 10.0 / 2.4 % and 86.0 / 11.5 / 2.5 %; liveline seed 1 with today's defaults,
+    93.9 / 5.8 / 0.3 % and 94.3 / 5.3 / 0.4 %. A gain on paper, none that one seed can tell on
+    liveline: `online` stays the default until more runs decide it."""
     actor_lr: float = 3e-4
     """Actor learning rate (the paper's 1e-3 oscillates here; 3e-4 is DDPG's common choice)."""
     critic_lr: float = 1e-3

@@ -235,7 +235,7 @@ class Sweep:
     """Override the training length of every run."""
     train_options: str = ""
     """Further `hotstick train` options for every run, as one string, written with the "=":
-    `--train-options="--demo-bc-weight 0"`. Checked before any run starts."""
+    `--train-options="--deployed-actor target"`. Checked before any run starts."""
     eval_episodes: int = 1000
     eval_seed: int = 20_000
     """Evaluation episodes are drawn with this seed, apart from every training seed."""

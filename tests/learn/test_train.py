@@ -144,6 +144,8 @@ def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
         "40",
         "--eval-episodes",
         "2",
+        "--demo-bc-weight",  # the demonstrations kept apart for the BC term are checkpointed too
+        "0.4",
     ]
     args = [sys.executable, "-m", "tools.cli", *train_args, "--out", str(out)]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -48,9 +48,9 @@ def test_a_tiny_sweep_trains_evaluates_and_tabulates(tmp_path):
 def test_a_single_target_sweep_is_evaluated_on_its_training_target(tmp_path):
     out = tmp_path / "sweep"
     args = ["sweep", "--out", str(out), "--algos", "ddpg", "--seeds", "1", "--mode", "single"]
-    assert main([*args, "--total-steps", "300", "--eval-episodes", "2", "--train-options=--demo-bc-weight 0"]) == 0
+    assert main([*args, "--total-steps", "300", "--eval-episodes", "2", "--train-options=--demo-bc-weight 0.3"]) == 0
     cfg = json.loads((out / "paper-single-ddpg-s1" / "config.json").read_text())["config"]
-    assert cfg["demo_bc_weight"] == 0 and cfg["total_steps"] == 300  # every run gets the options
+    assert cfg["demo_bc_weight"] == 0.3 and cfg["total_steps"] == 300  # every run gets the options
     ev = json.loads((out / "paper-single-ddpg-s1" / "eval-paper-single-2.json").read_text())
     assert ev["episode"] == 0 and ev["episodes"] == 2
     assert "on the training target" in (out / "sweep.md").read_text()
