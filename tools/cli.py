@@ -419,8 +419,10 @@ class HilFaults:
     episode: int = 0
     cycle_hz: float = 100.0
     """Control cycle, as `hotstick hil`."""
-    at_s: float = 0.6
-    """When each fault is injected (the shipped policy is then near its fastest on the default scene)."""
+    at_s: float = 0.3
+    """When each fault is injected: the shipped policy is then near its fastest on the default scene
+    (session 17's: 1.18 rad/s; it stops on a tracking brake at 0.45 s, so session 8's 0.6 s found the
+    arm already at rest)."""
     duration_s: float = 3.0
     """Simulated seconds per run at most."""
     kinds: tuple[str, ...] = ()

@@ -8,7 +8,7 @@ from tools.cli import main
 
 def test_faults_on_a_moving_arm_are_detected_at_once_and_the_arm_comes_to_rest(tmp_path):
     out = tmp_path / "faults"
-    args = ["hil-faults", "--kinds", "nan_policy", "drive_fault", "--at-s", "0.6", "--duration-s", "1.5"]
+    args = ["hil-faults", "--kinds", "nan_policy", "drive_fault", "--duration-s", "1.5"]  # the default --at-s
     assert main([*args, "--out", str(out)]) == 0
     r = json.loads((out / "report.json").read_text())
     assert r["cycle_hz"] == 100 and r["all_handled"]
