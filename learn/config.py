@@ -13,14 +13,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-ALGOS = ("per-ddpg", "ddpg", "dqn")
+Algo = Literal["per-ddpg", "ddpg", "dqn"]
+ALGOS: tuple[str, ...] = typing.get_args(Algo)
 
 
 @dataclass
 class TrainConfig:
     """`hotstick train`: PER-DDPG, DDPG or DQN on the live-line task."""
 
-    algo: Literal["per-ddpg", "ddpg", "dqn"] = "per-ddpg"
+    algo: Algo = "per-ddpg"
     """per-ddpg: DDPG with prioritized replay; ddpg: uniform replay; dqn: discrete actions."""
     family: Literal["paper", "liveline"] = "paper"
     """Scenario family to train on."""
@@ -259,8 +260,6 @@ def load_config_file(path: Path, base: TrainConfig | None = None) -> TrainConfig
 
 def validate(cfg: TrainConfig) -> TrainConfig:
     """Refuse values that cannot train, naming the field."""
-    if cfg.algo not in ALGOS:
-        raise ConfigError(f"algo = {cfg.algo!r}: must be one of {', '.join(ALGOS)}")
     for name, hint in typing.get_type_hints(TrainConfig).items():  # a TOML file can name any string
         allowed = typing.get_args(hint) if typing.get_origin(hint) is Literal else ()
         if allowed and getattr(cfg, name) not in allowed:

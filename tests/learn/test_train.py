@@ -198,6 +198,7 @@ def test_config_file_unknown_key_and_bad_values(tmp_path):
         ("select_window = 0", "select_window"),
         ("select_episodes = 5\nselect_seed = 10000", "select_seed"),
         ('deployed_actor = "average"', "deployed_actor"),
+        ('algo = "sac"', "algo"),
         ('family = "transmission"', "family"),
     ):
         p.write_text(line + "\n")
