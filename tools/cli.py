@@ -498,10 +498,76 @@ class BenchEnv:
 
 
 @dataclass
+class BenchReplay:
+    """Prioritized replay sample + priority update against cpprb's, same data (tools/bench_replay.py)."""
+
+    quick: bool = False
+    """Fewer steps (a smoke run)."""
+
+    def run(self) -> int:
+        from tools.bench_replay import main as bench
+
+        return bench(["--quick"] if self.quick else [])
+
+
+@dataclass
+class BenchPolicy:
+    """Single-observation policy latency: onnxruntime against PyTorch eager and numpy (tools/bench_policy.py)."""
+
+    calls: int = 5000
+    """Calls per block and variant."""
+    blocks: int = 5
+    """Blocks per variant, interleaved."""
+
+    def run(self) -> int:
+        from tools.bench_policy import main as bench
+
+        return bench(["--calls", str(self.calls), "--blocks", str(self.blocks)])
+
+
+@dataclass
+class BenchSafety:
+    """The safety layer's stages on recorded cycles, under the loop's scheduling (tools/bench_safety.py)."""
+
+    episodes: int = 6
+    """Liveline episodes recorded."""
+    seconds: float = 2.0
+    """Simulated time recorded per episode."""
+
+    def run(self) -> int:
+        from tools.bench_safety import main as bench
+
+        return bench(["--episodes", str(self.episodes), "--seconds", str(self.seconds)])
+
+
+@dataclass
+class BenchUpdate:
+    """One PER-DDPG learning update at 1 torch thread against N (tools/bench_update.py)."""
+
+    threads: int = 2
+    """The thread count compared with 1."""
+    updates: int = 300
+    """Updates per block."""
+    blocks: int = 5
+    """Blocks per thread count, interleaved."""
+
+    def run(self) -> int:
+        from tools.bench_update import main as bench
+
+        return bench(["--threads", str(self.threads), "--updates", str(self.updates), "--blocks", str(self.blocks)])
+
+
+@dataclass
 class Bench:
     """Benchmarks; each prints medians, p99 and ratios against a peer run in the same process."""
 
-    cmd: Annotated[BenchEnv, tyro.conf.subcommand("env")]
+    cmd: (
+        Annotated[BenchEnv, tyro.conf.subcommand("env")]
+        | Annotated[BenchReplay, tyro.conf.subcommand("replay")]
+        | Annotated[BenchPolicy, tyro.conf.subcommand("policy")]
+        | Annotated[BenchSafety, tyro.conf.subcommand("safety")]
+        | Annotated[BenchUpdate, tyro.conf.subcommand("update")]
+    )
 
     def run(self) -> int:
         return self.cmd.run()

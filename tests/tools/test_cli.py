@@ -101,3 +101,12 @@ def test_eval_of_one_episode_runs_only_that_target_and_refuses_a_missing_one(tmp
     assert sorted(v["episodes"] for v in r["per_region"].values()) == [0, 0, 3]  # one target, one region
     assert main([*args, "--episode", "99"]) == 2
     assert "episode = 99" in capsys.readouterr().err
+
+
+def test_bench_subcommands_reach_their_scripts(capsys):
+    # Tiny runs through the one command: each prints its table and its ratio against the peer it
+    # times in the same process (the figures themselves are not asserted: shared machines are noisy).
+    assert main(["bench", "update", "--updates", "2", "--blocks", "1"]) == 0
+    assert "1 thread / 2 threads:" in capsys.readouterr().out
+    assert main(["bench", "policy", "--calls", "20", "--blocks", "1"]) == 0
+    assert "torch eager / onnxruntime:" in capsys.readouterr().out
