@@ -202,7 +202,10 @@ class TrainConfig:
     """Seed of the validation episodes for `select_episodes`: apart from training seeds, `eval_seed`
     and the held-out seed (30000) the reported figures use."""
     torch_threads: int = 1
-    """Intra-op threads for torch: 1 is fastest for these small networks and leaves a core to the simulator."""
+    """Intra-op threads for torch. On this idle 2-core machine 2 threads make an update 1.22x faster
+    (7.71 against 6.30 ms, `tools/bench_update.py`, session 18), and updates are about half of a
+    training step: ~10 % of wall time for one run alone, a loss when two runs share the cores. 1 keeps
+    two runs (a sweep with `--jobs 2`, or a training beside an evaluation) off each other's core."""
     extra: dict[str, Any] = field(default_factory=dict)
     """Free-form notes recorded with the run (not used by training)."""
 

@@ -1,9 +1,10 @@
 """One PER-DDPG learning update (critics, delayed actor, soft updates) at 1 torch thread against N.
 
-The update is what bounds training here: at the default config it is about two thirds of a
-training step's time, and nearly all of it is matrix products (batch x 256 x 256), which is what
-extra intra-op threads can share. One process, one agent of the default config, the same batch;
-thread counts interleaved in blocks so machine noise hits each alike. Run it on an idle machine:
+The update is the largest part of training here: at the default config (one update every two
+environment steps) about half of a training step's time, and most of it matrix products
+(batch x 256 x 256), which is what extra intra-op threads can share. One process, one agent of
+the default config, the same batch; thread counts interleaved in blocks so machine noise hits each
+alike. Run it on an idle machine:
 a second busy process takes the core the extra thread would use.
 
     python tools/bench_update.py [--threads 2] [--updates 300] [--blocks 5]

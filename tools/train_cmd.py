@@ -36,6 +36,23 @@ def parse_train_options(argv: list[str], base=None, prog: str = "hotstick train"
     return validate(tyro.cli(TrainConfig, args=argv, default=base or TrainConfig(), prog=prog))
 
 
+def recorded_config(run: Path):
+    """What a run to resume was started with, from its `config.json`, so the progress bar names its
+    algorithm, family, seed and step budget (training itself reads the checkpoint's copy); the
+    defaults, pointed at `run`, when the file is missing or unreadable: `train` then says what is wrong
+    with the checkpoint."""
+    import dataclasses
+    import json
+
+    from learn.config import TrainConfig, from_jsonable
+
+    try:
+        cfg = from_jsonable(json.loads((run / "config.json").read_text())["config"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return TrainConfig(out=run)
+    return dataclasses.replace(cfg, out=run)
+
+
 def train_main(argv: list[str]) -> int:
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -49,7 +66,7 @@ def train_main(argv: list[str]) -> int:
     resume, argv = _pop_option(argv, "--resume")
     try:
         base = load_config_file(Path(config_path)) if config_path else TrainConfig()
-        cfg = TrainConfig(out=Path(resume)) if resume else parse_train_options(argv, base)
+        cfg = recorded_config(Path(resume)) if resume else parse_train_options(argv, base)
     except ConfigError as exc:
         print(f"hotstick: {exc}", file=sys.stderr)
         return 2

@@ -120,6 +120,8 @@ def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
     import sys
     import time
 
+    from tools.train_cmd import recorded_config
+
     out = tmp_path / "killed"
     train_args = [
         "train",
@@ -159,6 +161,8 @@ def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
     done_before = ck["counters"]["global_step"]
     assert 400 <= done_before < 4000 and ck["counters"]["checkpoint_step"] == done_before  # between episodes
     assert not list(out.glob(".checkpoint.pt.*"))  # no temporary left that could be mistaken for one
+    recorded = recorded_config(out)  # what `--resume` labels its progress bar with
+    assert (recorded.seed, recorded.total_steps, recorded.out) == (5, 4000, out)
     train(TrainConfig(out=out), resume=True)
     ck = load_checkpoint(out / "checkpoint.pt")
     assert ck["counters"]["global_step"] == 4000
