@@ -1,7 +1,8 @@
 """The training loop, top to bottom: environment, agent, replay, then one loop over environment steps.
 
     run folder/
-      config.json        the resolved config (preset and overrides applied), code version
+      config.json        the resolved config (preset and overrides applied), the code version it
+                         started at and (`resumed_at`) the one of each resume
       progress.csv       one row per training episode: step, return, outcome, region, length
       eval.csv           one row per periodic evaluation
       tb/                TensorBoard events (losses, returns, success rate)
@@ -62,6 +63,15 @@ def code_version() -> str:
         return rev.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "") if rev.returncode == 0 else "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"
+
+
+def _recorded_meta(out: Path) -> dict:
+    """The run's config.json as written, or {} when it is missing or unreadable."""
+    try:
+        meta = json.loads((out / "config.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return meta if isinstance(meta, dict) else {}
 
 
 def make_agent(cfg: TrainConfig, n: int = LAYOUT.size):
@@ -209,6 +219,12 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
         "torch": torch.__version__,
         "observation_layout": LAYOUT.to_dict(),
     }
+    if resume:
+        # The commit the run started at stays its code version; each resume adds the one it ran on.
+        earlier = _recorded_meta(out)
+        if "code_version" in earlier:
+            meta["code_version"] = earlier["code_version"]
+        meta["resumed_at"] = [*earlier.get("resumed_at", []), code_version()]
     atomic_write_text(out / "config.json", json.dumps(meta, indent=1))
 
     # -- set-up ------------------------------------------------------------------------------

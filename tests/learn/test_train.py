@@ -1,5 +1,6 @@
 import csv
 import dataclasses
+import json
 import pickle
 from pathlib import Path
 
@@ -163,9 +164,12 @@ def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
     assert not list(out.glob(".checkpoint.pt.*"))  # no temporary left that could be mistaken for one
     recorded = recorded_config(out)  # what `--resume` labels its progress bar with
     assert (recorded.seed, recorded.total_steps, recorded.out) == (5, 4000, out)
+    started_at = json.loads((out / "config.json").read_text())["code_version"]
     train(TrainConfig(out=out), resume=True)
     ck = load_checkpoint(out / "checkpoint.pt")
     assert ck["counters"]["global_step"] == 4000
+    meta = json.loads((out / "config.json").read_text())  # the start's code version kept, the resume's added
+    assert meta["code_version"] == started_at and len(meta["resumed_at"]) == 1
 
     # The resumed run retraced the killed one: the same episodes, evaluations and final weights as a
     # run never killed (the wall clock apart), and no episode logged twice.
