@@ -146,15 +146,15 @@ class TrainConfig:
     """Discount. The paper's 0.99 over 2000-step episodes; ours last 200 steps at 20 Hz, 0.98 ~ a 2.5 s horizon."""
     tau: float = 0.005
     """Soft target update rate."""
-    deployed_actor: Literal["online", "target"] = "online"
+    deployed_actor: Literal["online", "target"] = "target"
     """The actor that evaluation runs and `hotstick export` writes (DDPG): `online`, the last iterate
     of training, or `target`, its Polyak average with `tau` (about the last 200 actor updates, 800
-    environment steps). Training is the same either way. Scored both ways on the same 1,000 held-out
-    episodes, online against target: session 16's paper seed 1, 91.9 / 3.3 / 4.8 % and 93.6 / 3.9 /
-    2.5 %; paper seed 2, 92.9 / 3.6 / 3.5 % and 94.4 / 2.8 / 2.8 %; liveline seed 1 (session 16's,
-    200k buffer), 87.6 / 10.0 / 2.4 % and 86.0 / 11.5 / 2.5 %; liveline seed 1 with today's defaults,
-    93.9 / 5.8 / 0.3 % and 94.3 / 5.3 / 0.4 %. A gain on paper, none that one seed can tell on
-    liveline: `online` stays the default until more runs decide it."""
+    environment steps). Training is the same either way. `target` (default since session 18): on the
+    six networks of the current recipe, scored both ways on the same 1,000 held-out episodes, the
+    target's success minus the online's was +1.7, +1.5, +1.0 points (paper seeds 1-3) and +0.4, -0.4,
+    +1.7 (liveline seeds 1-3); three seeds, online against target, paper 93.1 / 3.3 / 3.5 % and
+    94.5 / 3.2 / 2.2 %, liveline 93.3 / 5.7 / 1.0 % and 93.9 / 5.1 / 1.0 % (success / collision /
+    incomplete). A run recorded before the option (and the paper preset) deploys its online actor."""
     actor_lr: float = 3e-4
     """Actor learning rate (the paper's 1e-3 oscillates here; 3e-4 is DDPG's common choice)."""
     critic_lr: float = 1e-3

@@ -242,8 +242,8 @@ def test_a_recorded_config_keeps_what_it_trained_with_before_an_option_existed()
     cfg = from_jsonable(recorded)
     assert cfg.seed == 4 and (cfg.her_k, cfg.collision_penalty, cfg.action_delay_steps) == (0, 10.0, 1)
     assert make_agent(cfg).deployed_actor == "online"  # a run from before the option shipped its online actor
-    averaged = make_agent(TrainConfig(deployed_actor="target"))
-    assert averaged.policy is averaged.actor_target  # the option reaches the agent evaluation and export use
+    averaged = make_agent(TrainConfig())
+    assert averaged.policy is averaged.actor_target  # the default reaches the agent evaluation and export use
     paper = apply_preset(TrainConfig(preset="paper"))
     assert (paper.deployed_actor, paper.n_step, paper.clearance_slowdown_m) == ("online", 1, 0.0)  # the paper's DDPG
     assert task_config_for(cfg).reward == RewardConfig()  # a resumed pre-session-12 run keeps its reward
