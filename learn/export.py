@@ -173,11 +173,14 @@ def policy_metadata(config: dict, algo: str, family: str, seed: int, counters: d
     }
 
 
-def export_checkpoint(checkpoint: Path, out: Path, n_parity: int = 10_000, seed: int = 123) -> ExportReport:
-    """Load a training checkpoint, record parity observations from its family, export."""
+def export_checkpoint(
+    checkpoint: Path, out: Path, n_parity: int = 10_000, seed: int = 123, actor: str | None = None
+) -> ExportReport:
+    """Load a training checkpoint, record parity observations from its family, export. `actor`
+    ("online" or "target") overrides the run's recorded deployed actor; the metadata says which."""
     from learn.train import load_agent
 
-    agent, cfg, ck = load_agent(checkpoint)
+    agent, cfg, ck = load_agent(checkpoint, actor=actor)
     policy = agent.policy.eval()
     rng = np.random.default_rng(seed)
     act = lambda o: agent.act(o, rng, explore=False)  # noqa: E731  (the trained policy drives part of it)

@@ -36,7 +36,7 @@ import torch
 from core.io import atomic_write_bytes, atomic_write_text
 from core.observation import LAYOUT
 from learn.agents import DDPGAgent, DQNAgent
-from learn.checkpoint import load_checkpoint, restore_rng, rng_state, save_checkpoint
+from learn.checkpoint import CheckpointError, load_checkpoint, restore_rng, rng_state, save_checkpoint
 from learn.config import TrainConfig, apply_preset, from_jsonable, to_jsonable, validate
 from learn.evaluate import run_episodes, summarize
 from learn.hindsight import EpisodeTrace, relabel
@@ -106,11 +106,18 @@ def uses_demos(cfg: TrainConfig) -> bool:
     return cfg.algo != "dqn" and cfg.demo_steps > 0 and cfg.demo_bc_weight > 0
 
 
-def load_agent(checkpoint: Path, older_layout_ok: bool = False):
+def load_agent(checkpoint: Path, older_layout_ok: bool = False, actor: str | None = None):
     """The agent of a checkpoint with its weights (and the config it was trained with). With
-    `older_layout_ok`, an agent of an older observation layout (its `obs_size` floats lead this one's)."""
+    `older_layout_ok`, an agent of an older observation layout (its `obs_size` floats lead this one's).
+    `actor` ("online" or "target") overrides the deployed actor the run recorded, in the returned config
+    too; CheckpointError for a DQN checkpoint, which has no actor."""
     ck = load_checkpoint(checkpoint, older_layout_ok=older_layout_ok)
     cfg = from_jsonable(ck["config"])
+    if actor is not None:
+        if cfg.algo == "dqn":
+            raise CheckpointError(f"{checkpoint}: a dqn checkpoint has no actor to choose (--actor {actor})")
+        cfg = dataclasses.replace(cfg, deployed_actor=actor)
+        ck["config"] = {**ck["config"], "deployed_actor": actor}
     agent = make_agent(cfg, ck["layout"].size)
     for k, m in agent.modules().items():
         if k in ck["modules"]:

@@ -202,6 +202,9 @@ class Eval:
     episode: int | None = None
     """Only this listed episode, every time (the single-target setting of `train --mode single`); with a
     family name, of the family's default scene."""
+    actor: Literal["recorded", "online", "target"] = "recorded"
+    """Which actor of a DDPG checkpoint runs: the one its run deploys (`deployed_actor` in its config),
+    the online actor, or its Polyak-averaged target. Checkpoints only: an artifact holds one."""
     quiet: bool = False
 
     def run(self) -> int:
@@ -216,6 +219,7 @@ class Eval:
             self.quiet,
             safety=self.safety == "on",
             episode=self.episode,
+            actor=None if self.actor == "recorded" else self.actor,
         )
 
 
@@ -235,7 +239,7 @@ class Sweep:
     """Override the training length of every run."""
     train_options: str = ""
     """Further `hotstick train` options for every run, as one string, written with the "=":
-    `--train-options="--deployed-actor target"`. Checked before any run starts."""
+    `--train-options="--n-step 1"`. Checked before any run starts."""
     eval_episodes: int = 1000
     eval_seed: int = 20_000
     """Evaluation episodes are drawn with this seed, apart from every training seed."""
@@ -281,6 +285,9 @@ class Export:
     """The .onnx file to write (atomically; nothing is written if the export is refused)."""
     parity_observations: int = 10_000
     """Observations recorded from the task for the parity check (edge cases are added)."""
+    actor: Literal["recorded", "online", "target"] = "recorded"
+    """Which actor of a DDPG checkpoint the artifact carries: the one its run deploys, the online actor,
+    or its Polyak-averaged target (the metadata's training config says which)."""
 
     def run(self) -> int:
         from learn.checkpoint import CheckpointError
@@ -288,7 +295,8 @@ class Export:
 
         ck = self.checkpoint / "policy.pt" if self.checkpoint.is_dir() else self.checkpoint
         try:
-            r = export_checkpoint(ck, self.out, n_parity=self.parity_observations)
+            actor = None if self.actor == "recorded" else self.actor
+            r = export_checkpoint(ck, self.out, n_parity=self.parity_observations, actor=actor)
         except (CheckpointError, ExportError) as exc:
             return _err(str(exc))
         print(

@@ -118,13 +118,14 @@ def train_main(argv: list[str]) -> int:
     return 0
 
 
-def load_policy(path: Path):
-    """A checkpoint's deterministic policy: raw observation -> normalized action."""
+def load_policy(path: Path, actor: str | None = None):
+    """A checkpoint's deterministic policy: raw observation -> normalized action (`actor` overrides
+    the run's deployed actor, as in `learn.train.load_agent`)."""
     import numpy as np
 
     from learn.train import load_agent
 
-    agent, cfg, ck = load_agent(path, older_layout_ok=True)
+    agent, cfg, ck = load_agent(path, older_layout_ok=True, actor=actor)
     rng = np.random.default_rng(0)
     n = ck["layout"].size  # a policy of an older layout gets the fields it was trained on
     return (lambda obs: agent.act(obs[:n], rng, explore=False)), cfg
@@ -177,6 +178,7 @@ def eval_main(
     quiet: bool,
     safety: bool = False,
     episode: int | None = None,
+    actor: str | None = None,
 ) -> int:
     from rich.console import Console
 
@@ -191,12 +193,16 @@ def eval_main(
     console = Console(stderr=True)
     try:
         if Path(policy).suffix == ".onnx":
+            if actor is not None:
+                raise CheckpointError(f"{policy}: an exported artifact holds one actor; --actor is for checkpoints")
             act, algo, training = _onnx_policy(policy)
             task = _task_of(training)
+            deployed = (training or {}).get("deployed_actor", "online") if algo != "dqn" else None
         else:
-            act, cfg = load_policy(policy)
+            act, cfg = load_policy(policy, actor)
             algo = cfg.algo
             task = evaluation_task_for(cfg)
+            deployed = cfg.deployed_actor if algo != "dqn" else None
     except CheckpointError as exc:
         print(f"hotstick: {exc}", file=sys.stderr)
         return 2
@@ -227,11 +233,13 @@ def eval_main(
             )
     s = summarize(recs)
     s.update({"policy": str(policy), "scenarios": scenarios, "seed": seed, "algo": algo, "safety": safety})
+    s["actor"] = deployed  # which of a DDPG run's actors this was: online or its Polyak-averaged target
     s["episode"] = episode
     # The command path the policy was evaluated on (its training's): the layer, when on, drives it instead.
     s["action_delay_steps"] = None if safety else task.sim2real.action_delay_steps
     s["jerk_limited"] = task.jerk_limited
     if json_out:  # before the table: a reader that closes stdout early (`| head`) must not lose it
         atomic_write_text(json_out, json.dumps(s, indent=1))
-    print(markdown_table(s, f"{algo} on {scenarios} (seed {seed}{', safety layer on' if safety else ''})"))
+    who = f"{algo} ({deployed} actor)" if deployed else algo
+    print(markdown_table(s, f"{who} on {scenarios} (seed {seed}{', safety layer on' if safety else ''})"))
     return 0

@@ -106,6 +106,20 @@ def test_cli_export_from_a_run(tmp_path):
     np.testing.assert_allclose(onnx, target, atol=1e-4)
     assert np.abs(onnx - online).max() > 1e-3
     assert (tmp_path / "x.onnx").stat().st_size < 5 * 2**20
+
+    # `--actor online` takes the other actor of the same run, and the artifact's metadata says so.
+    assert main(["export", "--checkpoint", str(out), "--out", str(tmp_path / "o.onnx"), "--actor", "online"]) == 0
+    other = OnnxPolicy(tmp_path / "o.onnx")
+    np.testing.assert_allclose(np.stack([other.infer(o).action_rad_s.copy() for o in obs]), online, atol=1e-4)
+    assert json.loads(other.metadata["hotstick.training_config"])["deployed_actor"] == "online"
+    # eval chooses the same way and reports which actor ran; an artifact holds one, so it refuses the option.
+    report = tmp_path / "e.json"
+    online_eval = ["eval", "--policy", str(out / "policy.pt"), "--episodes", "2", "--actor", "online"]
+    assert main([*online_eval, "--json", str(report)]) == 0
+    assert json.loads(report.read_text())["actor"] == "online"
+    assert main(["eval", "--policy", str(tmp_path / "x.onnx"), "--episodes", "2", "--json", str(report)]) == 0
+    assert json.loads(report.read_text())["actor"] == "target"
+    assert main(["eval", "--policy", str(tmp_path / "x.onnx"), "--episodes", "2", "--actor", "target"]) == 2
     assert main(["export", "--checkpoint", str(tmp_path / "nope.pt"), "--out", str(tmp_path / "y.onnx")]) == 2
     assert not (tmp_path / "y.onnx").exists()
 

@@ -18,7 +18,7 @@ from learn.config import (
     load_config_file,
     to_jsonable,
 )
-from learn.train import evaluation_task_for, make_agent, task_config_for, train
+from learn.train import evaluation_task_for, load_agent, make_agent, task_config_for, train
 from sim.task import RewardConfig, SimToReal
 from tools.cli import main
 
@@ -62,6 +62,11 @@ def test_a_short_run_writes_everything(tmp_path, algo):
     pending = min(ck["config"]["n_step"] - 1, 500 - finished)
     assert 0 < finished <= 500 and ck["replay"]["storage/size"] == 500 - pending + ck["config"]["her_k"] * finished
     assert (ck["config"]["her_k"], ck["config"]["n_step"]) == (2, 3)
+    if algo == "dqn":  # nothing to choose between: asking for an actor is refused by name
+        with pytest.raises(CheckpointError, match="no actor"):
+            load_agent(out / "policy.pt", actor="target")
+    else:
+        assert load_agent(out / "policy.pt", actor="online")[1].deployed_actor == "online"
 
 
 def test_an_n_step_run_replays_every_step_once_with_its_span(tmp_path):
