@@ -65,8 +65,8 @@ def code_version() -> str:
         return "unknown"
 
 
-def _recorded_meta(out: Path) -> dict:
-    """The run's config.json as written, or {} when it is missing or unreadable."""
+def recorded_meta(out: Path) -> dict:
+    """The run folder's config.json as written, or {} when it is missing or unreadable."""
     try:
         meta = json.loads((out / "config.json").read_text())
     except (OSError, ValueError):
@@ -228,7 +228,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
     }
     if resume:
         # The commit the run started at stays its code version; each resume adds the one it ran on.
-        earlier = _recorded_meta(out)
+        earlier = recorded_meta(out)
         if "code_version" in earlier:
             meta["code_version"] = earlier["code_version"]
         meta["resumed_at"] = [*earlier.get("resumed_at", []), code_version()]

@@ -42,13 +42,13 @@ def recorded_config(run: Path):
     defaults, pointed at `run`, when the file is missing or unreadable: `train` then says what is wrong
     with the checkpoint."""
     import dataclasses
-    import json
 
     from learn.config import TrainConfig, from_jsonable
+    from learn.train import recorded_meta
 
     try:
-        cfg = from_jsonable(json.loads((run / "config.json").read_text())["config"])
-    except (OSError, ValueError, KeyError, TypeError):
+        cfg = from_jsonable(recorded_meta(run)["config"])
+    except (KeyError, TypeError, ValueError):
         return TrainConfig(out=run)
     return dataclasses.replace(cfg, out=run)
 
@@ -155,6 +155,16 @@ def _onnx_policy(path: Path):
     return act, p.metadata.get("hotstick.algo", "onnx"), json.loads(training) if training else None
 
 
+def _deployed_actor(algo: str, training_config: dict | None) -> str | None:
+    """Which DDPG actor an artifact holds, from its training config (a config from before the option
+    holds the online one); None for DQN or an artifact that does not say."""
+    from learn.config import BEFORE_THE_OPTION
+
+    if training_config is None or algo == "dqn":
+        return None
+    return training_config.get("deployed_actor", BEFORE_THE_OPTION["deployed_actor"])
+
+
 def _task_of(training_config: dict | None):
     """The task a policy was trained on (its command-path options), for its evaluation; the default
     task for an artifact that does not say. An option a config does not name predates it: it takes
@@ -197,7 +207,7 @@ def eval_main(
                 raise CheckpointError(f"{policy}: an exported artifact holds one actor; --actor is for checkpoints")
             act, algo, training = _onnx_policy(policy)
             task = _task_of(training)
-            deployed = (training or {}).get("deployed_actor", "online") if algo != "dqn" else None
+            deployed = _deployed_actor(algo, training)
         else:
             act, cfg = load_policy(policy, actor)
             algo = cfg.algo
