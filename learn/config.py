@@ -154,7 +154,8 @@ class TrainConfig:
     target's success minus the online's was +1.7, +1.5, +1.0 points (paper seeds 1-3) and +0.4, -0.4,
     +1.7 (liveline seeds 1-3); three seeds, online against target, paper 93.1 / 3.3 / 3.5 % and
     94.5 / 3.2 / 2.2 %, liveline 93.3 / 5.7 / 1.0 % and 93.9 / 5.1 / 1.0 % (success / collision /
-    incomplete). A run recorded before the option (and the paper preset) deploys its online actor."""
+    incomplete); liveline seed 4, trained since, +1.0. A run recorded before the option (and the paper
+    preset) deploys its online actor; `hotstick eval|export --actor` takes either of any run."""
     actor_lr: float = 3e-4
     """Actor learning rate (the paper's 1e-3 oscillates here; 3e-4 is DDPG's common choice)."""
     critic_lr: float = 1e-3
