@@ -6,11 +6,12 @@ Bad input ends with a one-line message on stderr and exit status 2, never a trac
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, ClassVar, Literal
 
 import tyro
 
@@ -505,64 +506,64 @@ class BenchEnv:
         return bench(self.steps, self.repeats, self.scenario)
 
 
+class _BenchScript:
+    """A bench subcommand that runs `tools/<script>.py`'s `main`, its fields passed as the script's
+    own options (`--name value`, a true bool as `--name`)."""
+
+    script: ClassVar[str]
+
+    def run(self) -> int:
+        import importlib
+
+        argv: list[str] = []
+        for f in dataclasses.fields(self):
+            value, flag = getattr(self, f.name), "--" + f.name.replace("_", "-")
+            argv += ([flag] if value else []) if isinstance(value, bool) else [flag, str(value)]
+        return importlib.import_module(f"tools.{self.script}").main(argv)
+
+
 @dataclass
-class BenchReplay:
+class BenchReplay(_BenchScript):
     """Prioritized replay sample + priority update against cpprb's, same data (tools/bench_replay.py)."""
 
+    script: ClassVar[str] = "bench_replay"
     quick: bool = False
     """Fewer steps (a smoke run)."""
 
-    def run(self) -> int:
-        from tools.bench_replay import main as bench
-
-        return bench(["--quick"] if self.quick else [])
-
 
 @dataclass
-class BenchPolicy:
+class BenchPolicy(_BenchScript):
     """Single-observation policy latency: onnxruntime against PyTorch eager and numpy (tools/bench_policy.py)."""
 
+    script: ClassVar[str] = "bench_policy"
     calls: int = 5000
     """Calls per block and variant."""
     blocks: int = 5
     """Blocks per variant, interleaved."""
 
-    def run(self) -> int:
-        from tools.bench_policy import main as bench
-
-        return bench(["--calls", str(self.calls), "--blocks", str(self.blocks)])
-
 
 @dataclass
-class BenchSafety:
+class BenchSafety(_BenchScript):
     """The safety layer's stages on recorded cycles, under the loop's scheduling (tools/bench_safety.py)."""
 
+    script: ClassVar[str] = "bench_safety"
     episodes: int = 6
     """Liveline episodes recorded."""
     seconds: float = 2.0
     """Simulated time recorded per episode."""
 
-    def run(self) -> int:
-        from tools.bench_safety import main as bench
-
-        return bench(["--episodes", str(self.episodes), "--seconds", str(self.seconds)])
-
 
 @dataclass
-class BenchUpdate:
+class BenchUpdate(_BenchScript):
     """One PER-DDPG learning update at 1 torch thread against N (tools/bench_update.py)."""
 
+    script: ClassVar[str] = "bench_update"
     threads: int = 2
     """The thread count compared with 1."""
     updates: int = 300
     """Updates per block."""
     blocks: int = 5
     """Blocks per thread count, interleaved."""
-
-    def run(self) -> int:
-        from tools.bench_update import main as bench
-
-        return bench(["--threads", str(self.threads), "--updates", str(self.updates), "--blocks", str(self.blocks)])
 
 
 @dataclass
