@@ -183,6 +183,14 @@ class TrainConfig:
     """Initial importance-sampling exponent, annealed linearly to 1 over the run."""
     per_eps: float = 1e-3
     """Added to |TD error| so no priority is zero."""
+    revisit_failures: float = 0.0
+    """Chance that a training episode replays one the learner failed before (same scene, target and
+    start pose) instead of a fresh draw (`learn.revisit`, random mode only): a curriculum that spends
+    more of the run where the policy fails. 0 (the default) draws every episode fresh."""
+    revisit_pool: int = 500
+    """Failed episodes kept for revisits, the oldest dropped first (with `revisit_failures`)."""
+    revisit_tries: int = 3
+    """Further failures after which a revisited episode leaves the pool (it also leaves on a success)."""
     eval_every_episodes: int = 250
     """Evaluate the deterministic policy every this many training episodes."""
     eval_episodes: int = 30
@@ -299,6 +307,13 @@ def validate(cfg: TrainConfig) -> TrainConfig:
             "clearance_slowdown_m must be >= 0 and clearance_floor in (0, 1] "
             f"({cfg.clearance_slowdown_m}, {cfg.clearance_floor})"
         )
+    if not 0 <= cfg.revisit_failures < 1 or cfg.revisit_pool < 1 or cfg.revisit_tries < 1:
+        raise ConfigError(
+            "revisit_failures must be in [0, 1), revisit_pool and revisit_tries at least 1 "
+            f"({cfg.revisit_failures}, {cfg.revisit_pool}, {cfg.revisit_tries})"
+        )
+    if cfg.revisit_failures > 0 and cfg.mode != "random":
+        raise ConfigError(f"revisit_failures = {cfg.revisit_failures}: revisits are for --mode random, not {cfg.mode}")
     if cfg.approach_slowdown_m < 0 or not 0 < cfg.approach_floor <= 1:
         raise ConfigError(
             "approach_slowdown_m must be >= 0 and approach_floor in (0, 1] "

@@ -42,6 +42,7 @@ from learn.evaluate import run_episodes, summarize
 from learn.hindsight import EpisodeTrace, relabel
 from learn.nstep import NStepWindow
 from learn.replay import make_replay
+from learn.revisit import FailureRevisits
 from learn.selection import candidates, select_policy, snapshot_path
 from sim.episodes import FamilyEpisodes, FixedEpisode, default_scenario
 from sim.scripted import ScriptedReach
@@ -126,9 +127,18 @@ def load_agent(checkpoint: Path, older_layout_ok: bool = False, actor: str | Non
 
 
 def episode_source_for(cfg: TrainConfig):
+    """The episodes of the run's setting, as the periodic evaluation and snapshot selection meet them."""
     if cfg.mode == "single":
         return FixedEpisode(default_scenario(cfg.family), 0)
     return FamilyEpisodes(cfg.family)
+
+
+def training_source_for(cfg: TrainConfig):
+    """The training episodes: the setting's, with failed ones revisited when `revisit_failures` > 0."""
+    source = episode_source_for(cfg)
+    if cfg.revisit_failures > 0:
+        return FailureRevisits(source, cfg.revisit_failures, cfg.revisit_pool, cfg.revisit_tries)
+    return source
 
 
 def policy_fn(agent):
@@ -240,7 +250,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
     rng = np.random.default_rng(cfg.seed)
     task_config = task_config_for(cfg)
     eval_task = evaluation_task_for(cfg)  # validation scores with the standard reward
-    env = make_env(episode_source_for(cfg), task_config, seed=cfg.seed)
+    env = make_env(training_source_for(cfg), task_config, seed=cfg.seed)
+    revisits = env.task.source if isinstance(env.task.source, FailureRevisits) else None
     agent = make_agent(cfg)
     replay = make_replay(
         "prioritized" if cfg.algo == "per-ddpg" else "uniform",
@@ -373,6 +384,11 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
                 trace = EpisodeTrace()
             if demo is None:  # the progress bar's success rate is the learner's own
                 recent.append(outcome == Outcome.SUCCESS)
+            if revisits is not None:  # a demonstration's failure is the script's, not the learner's
+                revisits.record(None if demo is not None else outcome == Outcome.SUCCESS)
+                if counters["episode"] % 100 == 0:
+                    logs.tb.add_scalar("train/revisit_pool", len(revisits), counters["global_step"])
+                    logs.tb.add_scalar("train/revisits", revisits.revisits, counters["global_step"])
             wall = time.perf_counter() - t0
             logs.row(
                 "progress",
