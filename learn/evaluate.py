@@ -36,6 +36,9 @@ class EpisodeRecord:
     """Steps with the tool on its target conductor before the target (`LiveLineReach.line_contact_steps`)."""
     start_clearance_m: float = float("inf")
     """How near the start pose is to a hazard the policy can steer clear of (`sim.task.nearest_hazard_m`)."""
+    scene: int = 0
+    """Which scene of the run the episode played in, counted from 0 in order of first use (a family
+    draws a new one every ten episodes; a scenario file is one scene)."""
 
 
 STEP_BINS = ((1, 10), (11, 30), (31, None))
@@ -43,6 +46,14 @@ STEP_BINS = ((1, 10), (11, 30), (31, None))
 START_CLEARANCE_BINS_M = (0.0, 0.05, 0.1, 0.2)
 """Lower edges of the start-clearance bins of the report: half the paper family's start poses sit
 within 0.1 m of a post or the ground, and most collisions come from those."""
+
+
+def scene_number(scenes: list, scenario) -> int:
+    """The episode's `EpisodeRecord.scene`: `scenes` holds the scene objects met so far, in order, and a
+    scene is new when the task's scenario object changes."""
+    if not scenes or scenes[-1] is not scenario:
+        scenes.append(scenario)
+    return len(scenes) - 1
 
 
 def run_episodes(
@@ -55,8 +66,10 @@ def run_episodes(
 ) -> list[EpisodeRecord]:
     env = make_env(source, config, seed=seed)
     records = []
+    scenes: list = []
     for k in range(n):
         ts = env.reset()
+        scene = scene_number(scenes, env.task.scenario)
         ret, steps = 0.0, 0
         while not ts.last():
             ts = env.step(policy(ts.observation["observation"]))
@@ -74,6 +87,7 @@ def run_episodes(
                 " / ".join(task.hit) if task.hit else None,
                 int(task.line_contact_steps),
                 float(task.start_clearance_m),
+                scene,
             )
         )
         if progress:
@@ -109,6 +123,7 @@ def summarize(recs: list[EpisodeRecord]) -> dict:
         "min_obstacle_distance_m": float(min(r.min_obstacle_m for r in recs)) if recs else 0.0,
         "collisions": _collisions(recs),
         "by_start_clearance": _by_start_clearance(recs),
+        "worst_scenes": _worst_scenes(recs),
         # Allowed, but behind the safety layer a tool held by the line becomes a tracking stop.
         "line_contact_rate": sum(r.line_contact_steps > 0 for r in recs) / max(1, len(recs)),
     }
@@ -123,6 +138,28 @@ def _collisions(recs: list[EpisodeRecord]) -> dict:
         name = f"{lo}-{hi}" if hi else f"{lo}+"
         by_step[name] = sum(lo <= r.steps and (hi is None or r.steps <= hi) for r in hits)
     return {"by_contact": dict(Counter(r.hit for r in hits).most_common()), "by_step": by_step}
+
+
+WORST_SCENES = 5
+"""Scenes listed in the report's `worst_scenes`: a few cluttered scenes can hold many of the failures."""
+
+
+def _worst_scenes(recs: list[EpisodeRecord]) -> dict:
+    """The scenes with the most failures (collisions first), and how many scenes the run met."""
+    by_scene: dict[int, list[EpisodeRecord]] = {}
+    for r in recs:
+        by_scene.setdefault(r.scene, []).append(r)
+    failures = Counter()
+    for i, rs in by_scene.items():
+        failures[i] = sum(r.outcome != Outcome.SUCCESS for r in rs)
+    ranked = sorted(
+        (i for i in by_scene if failures[i]),
+        key=lambda i: (-_rates(by_scene[i])["collision_rate"], -failures[i], i),
+    )
+    return {
+        "scenes": len(by_scene),
+        "worst": [{"scene": i, **_rates(by_scene[i])} for i in ranked[:WORST_SCENES]],
+    }
 
 
 def _by_start_clearance(recs: list[EpisodeRecord]) -> dict:
@@ -172,6 +209,14 @@ def markdown_table(summary: dict, title: str = "") -> str:
             if s["episodes"]
         ]
         lines.append("by start clearance: " + "; ".join(parts))
+    scenes = summary.get("worst_scenes", {})
+    if scenes.get("scenes", 0) > 1 and scenes["worst"]:
+        parts = [
+            f"#{w['scene']} {round(w['collision_rate'] * w['episodes'])} collided, "
+            f"{round(w['incomplete_rate'] * w['episodes'])} incomplete of {w['episodes']}"
+            for w in scenes["worst"]
+        ]
+        lines.append(f"worst scenes (of {scenes['scenes']}): " + "; ".join(parts))
     if summary.get("line_contact_rate"):
         lines.append(
             f"tool on its target conductor before the target in {100 * summary['line_contact_rate']:.1f} % of episodes"

@@ -681,7 +681,7 @@ def safe_evaluate(
 
     Outcomes as in `learn.evaluate`: success when the tip reaches the target, collision when any
     physics step broke clearance, contact or a limit, incomplete otherwise (a stop counts here)."""
-    from learn.evaluate import EpisodeRecord
+    from learn.evaluate import EpisodeRecord, scene_number
     from sim.task import Outcome
 
     env = make_env(source, TaskConfig(), seed=seed)
@@ -689,7 +689,7 @@ def safe_evaluate(
     layer_for = LayerPerScene(cfg)
 
     rng = np.random.default_rng(seed)
-    records = []
+    records, scenes = [], []
     for _ in range(n):
         c = run_episode(env, layer_for, "trained", rng, duration_s, lambda obs, k: policy_rad_s(obs))
         failed = c.clearance_violations + c.collisions + c.limit_violations > 0
@@ -705,6 +705,7 @@ def safe_evaluate(
                 c.min_clearance_m,
                 line_contact_steps=int(task.line_contact_steps),  # judged by the task at each control step
                 start_clearance_m=float(task.start_clearance_m),
+                scene=scene_number(scenes, task.scenario),
             )
         )
     return records

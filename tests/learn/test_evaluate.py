@@ -1,7 +1,7 @@
 import numpy as np
 
 from learn.evaluate import EpisodeRecord, markdown_table, run_episodes, summarize
-from sim.episodes import FixedEpisode, default_scenario
+from sim.episodes import FamilyEpisodes, FixedEpisode, default_scenario
 from sim.task import NO_RANDOMIZATION, Outcome, TaskConfig
 
 
@@ -57,3 +57,23 @@ def test_rates_are_reported_by_how_near_the_start_pose_is_to_a_hazard():
     assert "by start clearance: 0-0.05 m: 2 episodes, 50.0 % collision; 0.05-0.1 m: 1 episodes" in markdown_table(
         summarize(recs)
     )
+
+
+def test_the_report_names_the_scenes_that_hold_the_failures():
+    def rec(scene, outcome):
+        return EpisodeRecord(outcome, 1, 0.0, 20, np.inf, 0.1, scene=scene)
+
+    recs = [rec(0, Outcome.SUCCESS)] * 10 + [rec(1, Outcome.COLLISION)] * 3 + [rec(1, Outcome.SUCCESS)] * 7
+    recs += [rec(2, Outcome.INCOMPLETE)] * 4 + [rec(2, Outcome.SUCCESS)] * 6
+    worst = summarize(recs)["worst_scenes"]
+    assert worst["scenes"] == 3
+    assert [w["scene"] for w in worst["worst"]] == [1, 2]  # collisions first; a clean scene is not listed
+    assert worst["worst"][0]["collision_rate"] == 0.3 and worst["worst"][1]["incomplete_rate"] == 0.4
+    assert "worst scenes (of 3): #1 3 collided, 0 incomplete of 10; #2 0 collided, 4 incomplete of 10" in (
+        markdown_table(summarize(recs))
+    )
+
+
+def test_a_family_evaluation_counts_a_new_scene_every_ten_episodes():
+    recs = run_episodes(lambda obs: np.zeros(6), FamilyEpisodes("paper"), 12, TaskConfig(time_limit_s=0.2), seed=0)
+    assert [r.scene for r in recs] == [0] * 10 + [1] * 2
