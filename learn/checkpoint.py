@@ -53,12 +53,17 @@ def _set_random_state(r: np.random.RandomState, t: dict[str, Any]) -> None:
 
 
 def rng_state(
-    np_rng: np.random.Generator, task_random: np.random.RandomState, episode_random: np.random.RandomState | None = None
+    np_rng: np.random.Generator,
+    task_random: np.random.RandomState,
+    episode_random: np.random.RandomState | None = None,
+    draws_random: np.random.RandomState | None = None,
 ) -> dict[str, Any]:
     state = {"numpy": json.dumps(np_rng.bit_generator.state), "torch": torch.get_rng_state()}
     state["task"] = _random_state(task_random)
     if episode_random is not None:
         state["episodes"] = _random_state(episode_random)
+    if draws_random is not None:
+        state["draws"] = _random_state(draws_random)
     return state
 
 
@@ -67,12 +72,16 @@ def restore_rng(
     np_rng: np.random.Generator,
     task_random: np.random.RandomState,
     episode_random: np.random.RandomState | None = None,
+    draws_random: np.random.RandomState | None = None,
 ) -> None:
+    """Put the streams back. A checkpoint from before a stream existed leaves that one as seeded."""
     np_rng.bit_generator.state = json.loads(state["numpy"])
     torch.set_rng_state(state["torch"])
     _set_random_state(task_random, state["task"])
     if episode_random is not None and "episodes" in state:
         _set_random_state(episode_random, state["episodes"])
+    if draws_random is not None and "draws" in state:
+        _set_random_state(draws_random, state["draws"])
 
 
 def save_checkpoint(

@@ -129,6 +129,11 @@ class LiveLineReach(base.Task):
         # the noise and randomization draws of an episode depend on its length, so with one stream
         # two policies evaluated with the same seed would meet different episodes after the first.
         self.episode_random = np.random.RandomState(self.random.randint(2**31 - 1))
+        # And each episode's physical draws (the conductors' true offsets, damping, friction) and its
+        # sensor noise from a stream of that episode's own, seeded from a third: episode k of two
+        # policies on the same seed meets the same draws, and the same noise while they act alike.
+        self.draws_random = np.random.RandomState(self.random.randint(2**31 - 1))
+        self._draws = np.random.RandomState(0)  # replaced at each episode's start
         self.source = source
         self.config = config or TaskConfig()
         cfg = self.config.sim2real
@@ -204,21 +209,22 @@ class LiveLineReach(base.Task):
 
     def initialize_episode(self, physics: mujoco.Physics) -> None:
         scenario, episode = self.source.next(self.episode_random)
+        self._draws = draws = np.random.RandomState(self.draws_random.randint(2**31 - 1))
         if scenario is not self._scenario:
             self._load_scene(physics, scenario)
         cfg = self.config.sim2real
         model = physics.model
         offsets = np.zeros((len(scenario.conductors), 3))
         if cfg.jitter_conductors and scenario.position_uncertainty_m > 0 and len(offsets):
-            d = self.random.normal(size=offsets.shape)
+            d = draws.normal(size=offsets.shape)
             d /= np.linalg.norm(d, axis=1, keepdims=True)
-            offsets = d * scenario.position_uncertainty_m * self.random.uniform(size=(len(offsets), 1)) ** (1 / 3)
+            offsets = d * scenario.position_uncertainty_m * draws.uniform(size=(len(offsets), 1)) ** (1 / 3)
         model.geom_pos[self._conductor_geoms] = self._conductor_pos0 + offsets
         if self._zone_geoms.size:
             model.geom_pos[self._zone_geoms] = self._conductor_pos0 + offsets
         self._true_builder.set_scene(self.surveyed.shifted(offsets))
-        model.dof_damping[:] = self._damping0 * self.random.uniform(*cfg.damping_scale, size=N_JOINTS)
-        model.dof_frictionloss[:] = self._friction0 * self.random.uniform(*cfg.friction_scale, size=N_JOINTS)
+        model.dof_damping[:] = self._damping0 * draws.uniform(*cfg.damping_scale, size=N_JOINTS)
+        model.dof_frictionloss[:] = self._friction0 * draws.uniform(*cfg.friction_scale, size=N_JOINTS)
 
         physics.named.model.site_pos["target"] = episode.target_xyz
         physics.data.qpos[:N_JOINTS] = episode.q0_rad
@@ -384,7 +390,7 @@ class LiveLineReach(base.Task):
     def get_observation(self, physics: mujoco.Physics) -> collections.OrderedDict:
         measured = np.concatenate([physics.data.qpos[:N_JOINTS], physics.data.qvel[:N_JOINTS]])
         if self._noise_scale is not None:
-            measured += self.random.normal(size=2 * N_JOINTS) * self._noise_scale
+            measured += self._draws.normal(size=2 * N_JOINTS) * self._noise_scale
         obs, _ = self._builder.build(
             measured[:N_JOINTS],
             measured[N_JOINTS:],

@@ -64,6 +64,35 @@ def test_the_episodes_of_a_seed_do_not_depend_on_the_policy():
     assert episodes(lambda o: np.zeros(6)) == episodes(lambda o: rng.uniform(-1, 1, 6))
 
 
+def test_each_episode_meets_the_same_physical_draws_whatever_ran_before():
+    # The conductors' true offsets, damping, friction and the sensor noise of episode k must not
+    # depend on how long episodes 0..k-1 ran, or two policies on one seed are not compared fairly.
+    def second_episode(steps_in_first: int):
+        env = make_env(episode_source("liveline", "random"), seed=5)
+        env.reset()
+        for _ in range(steps_in_first):
+            env.step(np.zeros(6))
+        ts = env.reset()
+        m = env.physics.model
+        return (
+            m.geom_pos[env.task._conductor_geoms].copy(),
+            m.dof_damping.copy(),
+            m.dof_frictionloss.copy(),
+            ts.observation["observation"].copy(),  # holds the sensor noise of the first reading
+        )
+
+    short, long = second_episode(2), second_episode(15)
+    for a, b in zip(short, long):
+        np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(second_episode(2)[1], _first_damping(seed=5))  # and they do vary by episode
+
+
+def _first_damping(seed: int) -> np.ndarray:
+    env = make_env(episode_source("liveline", "random"), seed=seed)
+    env.reset()
+    return env.physics.model.dof_damping.copy()
+
+
 def test_scripted_reach_succeeds_on_shipped_episodes():
     sc = default_scenario("liveline")
     for k in range(3):
