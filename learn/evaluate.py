@@ -124,6 +124,9 @@ def summarize(recs: list[EpisodeRecord]) -> dict:
         "collisions": _collisions(recs),
         "by_start_clearance": _by_start_clearance(recs),
         "worst_scenes": _worst_scenes(recs),
+        # One letter an episode, in order (s success, c collision, v clearance, i incomplete): with the
+        # same --seed two reports meet the same episodes, so they compare episode by episode.
+        "episode_outcomes": "".join(OUTCOME_LETTERS[r.outcome] for r in recs),
         # Allowed, but behind the safety layer a tool held by the line becomes a tracking stop.
         "line_contact_rate": sum(r.line_contact_steps > 0 for r in recs) / max(1, len(recs)),
     }
@@ -140,6 +143,8 @@ def _collisions(recs: list[EpisodeRecord]) -> dict:
     return {"by_contact": dict(Counter(r.hit for r in hits).most_common()), "by_step": by_step}
 
 
+OUTCOME_LETTERS = {Outcome.SUCCESS: "s", Outcome.COLLISION: "c", Outcome.CLEARANCE: "v", Outcome.INCOMPLETE: "i"}
+"""The letters of `episode_outcomes` in the report."""
 WORST_SCENES = 5
 """Scenes listed in the report's `worst_scenes`: a few cluttered scenes can hold many of the failures."""
 

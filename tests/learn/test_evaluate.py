@@ -65,6 +65,7 @@ def test_the_report_names_the_scenes_that_hold_the_failures():
 
     recs = [rec(0, Outcome.SUCCESS)] * 10 + [rec(1, Outcome.COLLISION)] * 3 + [rec(1, Outcome.SUCCESS)] * 7
     recs += [rec(2, Outcome.INCOMPLETE)] * 4 + [rec(2, Outcome.SUCCESS)] * 6
+    assert summarize(recs)["episode_outcomes"] == "s" * 10 + "ccc" + "s" * 7 + "iiii" + "s" * 6
     worst = summarize(recs)["worst_scenes"]
     assert worst["scenes"] == 3
     assert [w["scene"] for w in worst["worst"]] == [1, 2]  # collisions first; a clean scene is not listed
