@@ -1,0 +1,75 @@
+"""Two evaluation reports of the same episodes, compared episode by episode.
+
+    python tools/compare_evals.py A.json B.json
+
+`hotstick eval --seed S` gives two policies the same episodes, scenes and per-episode draws, and its
+JSON keeps each episode's outcome (`episode_outcomes`). So two reports pair up: the episodes where
+only one policy succeeded (or collided) say more than the two rates, and McNemar's exact test on
+them says how often a difference that large comes from policies that are really alike.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+
+def mcnemar_exact_p(only_a: int, only_b: int) -> float:
+    """Two-sided exact McNemar p-value: the discordant pairs under Binomial(n, 1/2)."""
+    n = only_a + only_b
+    if n == 0:
+        return 1.0
+    k = min(only_a, only_b)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2**n
+    return min(1.0, 2 * tail)
+
+
+def compare(a: dict, b: dict) -> dict:
+    """Paired counts for success and for collision (clearance included), and their p-values."""
+    for name, r in (("A", a), ("B", b)):
+        if "episode_outcomes" not in r:
+            raise ValueError(f"report {name} has no episode_outcomes (written before they were recorded)")
+    oa, ob = a["episode_outcomes"], b["episode_outcomes"]
+    if (a.get("seed"), a.get("scenarios"), len(oa)) != (b.get("seed"), b.get("scenarios"), len(ob)):
+        raise ValueError(
+            f"not the same episodes: A is {len(oa)} of {a.get('scenarios')!r} seed {a.get('seed')}, "
+            f"B {len(ob)} of {b.get('scenarios')!r} seed {b.get('seed')}"
+        )
+    out: dict = {"episodes": len(oa)}
+    for what, letters in (("success", "s"), ("collision", "cv")):
+        only_a = sum(x in letters and y not in letters for x, y in zip(oa, ob))
+        only_b = sum(y in letters and x not in letters for x, y in zip(oa, ob))
+        out[what] = {
+            "a": sum(x in letters for x in oa),
+            "b": sum(y in letters for y in ob),
+            "only_a": only_a,
+            "only_b": only_b,
+            "p": mcnemar_exact_p(only_a, only_b),
+        }
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("a", type=Path)
+    ap.add_argument("b", type=Path)
+    args = ap.parse_args(argv)
+    try:
+        c = compare(json.loads(args.a.read_text()), json.loads(args.b.read_text()))
+    except (OSError, ValueError, KeyError) as exc:
+        print(f"compare_evals: {exc}", file=sys.stderr)
+        return 2
+    print(f"A = {args.a}\nB = {args.b}\n{c['episodes']} paired episodes\n")
+    print("| | A | B | only A | only B | McNemar exact p |")
+    print("|---|---|---|---|---|---|")
+    for what in ("success", "collision"):
+        d = c[what]
+        print(f"| {what} | {d['a']} | {d['b']} | {d['only_a']} | {d['only_b']} | {d['p']:.3g} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
