@@ -1,6 +1,6 @@
 """Revisiting failed training episodes: a curriculum that spends more of the run where the policy fails.
 
-On the paper family one scene in a hundred (three posts within 0.4 m of the base) held a quarter of the
+On the paper family one scene in a hundred (two posts within 0.4 m of the base) held a quarter of the
 shipped policy's collisions on the 1,000 held-out episodes; drawn uniformly, a training run meets such
 a scene as rarely as the evaluation does. `FailureRevisits` wraps the family's source: an episode the
 learner fails (a collision or a time-out) joins a pool, and each new training episode is, with
