@@ -154,17 +154,10 @@ def _worst_scenes(recs: list[EpisodeRecord]) -> dict:
     by_scene: dict[int, list[EpisodeRecord]] = {}
     for r in recs:
         by_scene.setdefault(r.scene, []).append(r)
-    failures = Counter()
-    for i, rs in by_scene.items():
-        failures[i] = sum(r.outcome != Outcome.SUCCESS for r in rs)
-    ranked = sorted(
-        (i for i in by_scene if failures[i]),
-        key=lambda i: (-_rates(by_scene[i])["collision_rate"], -failures[i], i),
-    )
-    return {
-        "scenes": len(by_scene),
-        "worst": [{"scene": i, **_rates(by_scene[i])} for i in ranked[:WORST_SCENES]],
-    }
+    rated = [{"scene": i, **_rates(rs)} for i, rs in by_scene.items()]
+    failed = [w for w in rated if w["success_rate"] < 1.0]
+    failed.sort(key=lambda w: (-w["collision_rate"], w["success_rate"], w["scene"]))
+    return {"scenes": len(by_scene), "worst": failed[:WORST_SCENES]}
 
 
 def _by_start_clearance(recs: list[EpisodeRecord]) -> dict:
