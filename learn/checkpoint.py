@@ -52,36 +52,22 @@ def _set_random_state(r: np.random.RandomState, t: dict[str, Any]) -> None:
     r.set_state((t["name"], t["keys"].numpy().astype(np.uint32), t["pos"], t["has_gauss"], t["cached"]))
 
 
-def rng_state(
-    np_rng: np.random.Generator,
-    task_random: np.random.RandomState,
-    episode_random: np.random.RandomState | None = None,
-    draws_random: np.random.RandomState | None = None,
-) -> dict[str, Any]:
+def rng_state(np_rng: np.random.Generator, task_streams: dict[str, np.random.RandomState]) -> dict[str, Any]:
+    """The run's generators: numpy's, torch's and the task's named streams (`LiveLineReach.streams`)."""
     state = {"numpy": json.dumps(np_rng.bit_generator.state), "torch": torch.get_rng_state()}
-    state["task"] = _random_state(task_random)
-    if episode_random is not None:
-        state["episodes"] = _random_state(episode_random)
-    if draws_random is not None:
-        state["draws"] = _random_state(draws_random)
+    state.update({name: _random_state(r) for name, r in task_streams.items()})
     return state
 
 
 def restore_rng(
-    state: dict[str, Any],
-    np_rng: np.random.Generator,
-    task_random: np.random.RandomState,
-    episode_random: np.random.RandomState | None = None,
-    draws_random: np.random.RandomState | None = None,
+    state: dict[str, Any], np_rng: np.random.Generator, task_streams: dict[str, np.random.RandomState]
 ) -> None:
     """Put the streams back. A checkpoint from before a stream existed leaves that one as seeded."""
     np_rng.bit_generator.state = json.loads(state["numpy"])
     torch.set_rng_state(state["torch"])
-    _set_random_state(task_random, state["task"])
-    if episode_random is not None and "episodes" in state:
-        _set_random_state(episode_random, state["episodes"])
-    if draws_random is not None and "draws" in state:
-        _set_random_state(draws_random, state["draws"])
+    for name, r in task_streams.items():
+        if name in state:
+            _set_random_state(r, state[name])
 
 
 def save_checkpoint(

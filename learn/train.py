@@ -272,7 +272,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
         replay.load_state(ckpt["replay"])
         if demos is not None and ckpt.get("demos") is not None:
             demos.load_state(ckpt["demos"])
-        restore_rng(ckpt["rng"], rng, env.task.random, env.task.episode_random, env.task.draws_random)
+        restore_rng(ckpt["rng"], rng, env.task.streams())
     logs = _logs = _Logs(out, resume, counters["episode"])
 
     def checkpoint(path: Path, with_replay: bool) -> None:
@@ -285,7 +285,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
             optimizers=agent.optimizers() if with_replay else {},
             replay=replay.state() if with_replay else None,
             demos=demos.state() if with_replay and demos is not None else None,
-            rng=rng_state(rng, env.task.random, env.task.episode_random, env.task.draws_random),
+            rng=rng_state(rng, env.task.streams()),
             loop={
                 "update_debt": update_debt,
                 "pending_obs": torch.from_numpy(np.array(seen).reshape(-1, LAYOUT.size)),

@@ -152,6 +152,11 @@ class LiveLineReach(base.Task):
         """Control steps of this episode, before the target was reached, with the tool on its target conductor."""
         self.episode: Episode | None = None
 
+    def streams(self) -> dict[str, np.random.RandomState]:
+        """The task's random streams by name, as a checkpoint keeps them: the task's own (which seeds
+        the others), the episodes' and the per-episode draws'."""
+        return {"task": self.random, "episodes": self.episode_random, "draws": self.draws_random}
+
     # -- scene ----------------------------------------------------------------------------------
     def _load_scene(self, physics: mujoco.Physics, scenario: Scenario) -> None:
         physics.reload_from_xml_string(build_mjcf(scenario))
