@@ -67,7 +67,12 @@ class TrainConfig:
     `n_step` 3: paper, 3 seeds, 84.5 -> 89.1 % success and 11.3 -> 6.4 % collision (session 15, last
     networks); liveline, seed 1, 84.5 -> 87.6 % and 14.1 -> 10.0 % (session 16). 0 turns it off."""
     clearance_floor: float = 0.3
-    """The fraction of the cap left at zero clearance (with `clearance_slowdown_m`)."""
+    """The fraction of the cap left at zero clearance (with `clearance_slowdown_m`). Lower leaves a
+    link closing on a post less speed to hit it with, and more episodes short of the target: paper,
+    seed 1, with `revisit_failures` 0.3, 1,000 paired held-out episodes (session 20), 0.3 -> 0.2 -> 0.1
+    gave 3.4 -> 1.6 -> 1.4 % collision and 2.0 -> 4.2 -> 5.3 % incomplete; 0.2 without revisits
+    95.3 / 1.5 / 3.2 %, but 0.2 with revisits on seeds 1-3 94.4 / 2.5 / 3.1 % (mean). 0.3 stays the
+    default: three seeds do not tell 0.2 from it, and liveline has not been run with 0.2."""
     total_steps: int = 400_000
     """Environment steps to train for, as both shipped policies. With the session-12 defaults 400k took
     40 min (paper, seed 2: 2,416 s) with a second training run on the other core of this 2-core machine,
