@@ -37,7 +37,7 @@ from core.io import atomic_write_bytes, atomic_write_text
 from core.observation import LAYOUT
 from learn.agents import DDPGAgent, DQNAgent
 from learn.checkpoint import CheckpointError, load_checkpoint, restore_rng, rng_state, save_checkpoint
-from learn.config import TrainConfig, apply_preset, from_jsonable, to_jsonable, validate
+from learn.config import ConfigError, TrainConfig, apply_preset, from_jsonable, to_jsonable, validate
 from learn.evaluate import run_episodes, summarize
 from learn.hindsight import EpisodeTrace, relabel
 from learn.nstep import NStepWindow
@@ -217,10 +217,13 @@ def evaluation_task_for(cfg: TrainConfig) -> TaskConfig:
     return TaskConfig(jerk_limited=cfg.jerk_limited, sim2real=sim2real)
 
 
-def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
+def train(cfg: TrainConfig, resume: bool = False, progress=None, extend_to: int | None = None) -> Path:
     """Train and return the run folder. `progress(dict)` is called about once a second, after each
     periodic evaluation ("eval"), for each selection candidate ("selecting") and with the chosen one
-    ("selected")."""
+    ("selected"). `extend_to` (with `resume`) raises the run's step budget: a finished or killed run
+    trains on to that many steps, everything else as recorded; PER's beta then anneals to 1 over
+    the new budget, as a run started with it would have. (A run ends mid-episode, so the extension
+    starts a new episode where that one was cut off: not a retrace of a run given the larger budget.)"""
     cfg = validate(apply_preset(cfg))
     out = Path(cfg.out)
     counters = {"global_step": 0, "episode": 0, "updates": 0}
@@ -229,6 +232,16 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
         ckpt = load_checkpoint(out / "checkpoint.pt")
         cfg = from_jsonable(ckpt["config"])
         counters = dict(ckpt["counters"])
+        if extend_to is not None:
+            if extend_to <= counters["global_step"] or extend_to < cfg.total_steps:
+                raise ConfigError(
+                    f"--total-steps {extend_to:,} would not extend {out}: it has run {counters['global_step']:,} "
+                    f"of {cfg.total_steps:,} steps"
+                )
+            extended_from = cfg.total_steps
+            cfg = dataclasses.replace(cfg, total_steps=extend_to)
+    elif extend_to is not None:
+        raise ConfigError("extend_to is for resuming a run")
     out.mkdir(parents=True, exist_ok=True)
     meta = {
         "config": to_jsonable(cfg),
@@ -242,6 +255,10 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None) -> Path:
         if "code_version" in earlier:
             meta["code_version"] = earlier["code_version"]
         meta["resumed_at"] = [*earlier.get("resumed_at", []), code_version()]
+        if extend_to is not None:  # the budgets it ran under, oldest first
+            meta["extended_from"] = [*earlier.get("extended_from", []), extended_from]
+        elif "extended_from" in earlier:
+            meta["extended_from"] = earlier["extended_from"]
     atomic_write_text(out / "config.json", json.dumps(meta, indent=1))
 
     # -- set-up ------------------------------------------------------------------------------

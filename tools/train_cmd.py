@@ -1,7 +1,8 @@
 """`hotstick train` and `hotstick eval`: argument handling and a progress display around `learn`.
 
 `train` reads `--config FILE.toml` first (unknown keys refused), then command-line options override
-it; `--resume RUN` continues a killed run from its last checkpoint with its recorded config.
+it; `--resume RUN` continues a killed run from its last checkpoint with its recorded config, and
+`--resume RUN --total-steps N` trains a run on to a larger budget (no other option goes with it).
 """
 
 from __future__ import annotations
@@ -53,6 +54,27 @@ def recorded_config(run: Path):
     return dataclasses.replace(cfg, out=run)
 
 
+def _resume_options(run: Path, config_path: str | None, argv: list[str]):
+    """`--resume RUN [--total-steps N]`: the run's recorded config and the budget to extend it to
+    (None: the recorded one). Anything else would be silently ignored, as the checkpoint's config
+    rules, so it is refused."""
+    from learn.config import ConfigError
+
+    total, rest = _pop_option(argv, "--total-steps")
+    if config_path is not None or rest:
+        given = " ".join(([f"--config {config_path}"] if config_path else []) + rest)
+        raise ConfigError(
+            f"--resume continues {run} with its recorded config; only --total-steps N may go with it, not: {given}"
+        )
+    if total is None:
+        return recorded_config(run), None
+    try:
+        steps = int(total.replace("_", ""))
+    except ValueError:
+        raise ConfigError(f"--total-steps must be a whole number of steps, not {total!r}") from None
+    return recorded_config(run), steps
+
+
 def train_main(argv: list[str]) -> int:
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -64,9 +86,13 @@ def train_main(argv: list[str]) -> int:
     console = Console(stderr=True)
     config_path, argv = _pop_option(argv, "--config")
     resume, argv = _pop_option(argv, "--resume")
+    extend_to = None
     try:
-        base = load_config_file(Path(config_path)) if config_path else TrainConfig()
-        cfg = recorded_config(Path(resume)) if resume else parse_train_options(argv, base)
+        if resume:
+            cfg, extend_to = _resume_options(Path(resume), config_path, argv)
+        else:
+            base = load_config_file(Path(config_path)) if config_path else TrainConfig()
+            cfg = parse_train_options(argv, base)
     except ConfigError as exc:
         print(f"hotstick: {exc}", file=sys.stderr)
         return 2
@@ -80,7 +106,8 @@ def train_main(argv: list[str]) -> int:
         TimeRemainingColumn(),
         console=console,
     ) as bar:
-        task = bar.add_task(f"{cfg.algo} {cfg.family}/{cfg.mode} seed {cfg.seed}", total=cfg.total_steps, info="")
+        total = extend_to or cfg.total_steps
+        task = bar.add_task(f"{cfg.algo} {cfg.family}/{cfg.mode} seed {cfg.seed}", total=total, info="")
 
         def progress(d: dict) -> None:
             if "selecting" in d:
@@ -110,7 +137,7 @@ def train_main(argv: list[str]) -> int:
             )
 
         try:
-            out = train(cfg, resume=bool(resume), progress=progress)
+            out = train(cfg, resume=bool(resume), progress=progress, extend_to=extend_to)
         except (CheckpointError, ConfigError, FloatingPointError) as exc:
             print(f"hotstick: {exc}", file=sys.stderr)
             return 2

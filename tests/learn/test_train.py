@@ -192,6 +192,29 @@ def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
         torch.testing.assert_close(wa[k], wb[k], rtol=0, atol=0)
 
 
+def test_a_finished_run_trains_on_to_a_larger_budget(tmp_path, capsys):
+    cfg = _cfg(tmp_path)
+    train(cfg)
+    first = load_checkpoint(cfg.out / "final.pt")
+    args = ["train", "--resume", str(cfg.out)]
+    assert main([*args, "--total-steps", "500"]) == 2  # not an extension: refused before training
+    assert main([*args, "--total-steps", "900", "--seed", "4"]) == 2  # the recorded config rules
+    err = capsys.readouterr().err
+    assert "would not extend" in err and "only --total-steps N may go with it, not: --seed 4" in err
+    assert load_checkpoint(cfg.out / "checkpoint.pt")["counters"]["global_step"] == 500  # nothing touched
+
+    assert main([*args, "--total-steps", "900"]) == 0
+    ck = load_checkpoint(cfg.out / "final.pt")
+    assert ck["counters"]["global_step"] == 900 and ck["counters"]["episode"] > first["counters"]["episode"]
+    assert from_jsonable(ck["config"]).total_steps == 900
+    meta = json.loads((cfg.out / "config.json").read_text())
+    assert meta["extended_from"] == [500] and meta["config"]["total_steps"] == 900
+    steps = [int(r["step"]) for r in csv.DictReader((cfg.out / "progress.csv").open())]
+    assert steps == sorted(steps) and 500 < steps[-1] <= 900  # one log, on from where it stood
+    moved = [not torch.equal(a, b) for a, b in zip(first["modules"]["actor"].values(), ck["modules"]["actor"].values())]
+    assert any(moved)  # it trained on
+
+
 def test_config_file_unknown_key_and_bad_values(tmp_path):
     p = tmp_path / "c.toml"
     p.write_text('algo = "ddpg"\nbatch_size = 32\nhidden = [64, 64]\n')
