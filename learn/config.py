@@ -71,12 +71,16 @@ class TrainConfig:
     link closing on a post less speed to hit it with, and more episodes short of the target: paper,
     seed 1, with `revisit_failures` 0.3, 1,000 paired held-out episodes (session 20), 0.3 -> 0.2 -> 0.1
     gave 3.4 -> 1.6 -> 1.4 % collision and 2.0 -> 4.2 -> 5.3 % incomplete; 0.2 without revisits
-    95.3 / 1.5 / 3.2 %, but 0.2 with revisits on seeds 1-3 94.4 / 2.5 / 3.1 % (mean). 0.3 stays the
-    default: three seeds do not tell 0.2 from it, and liveline has not been run with 0.2."""
+    95.3 / 1.5 / 3.2 %, but 0.2 with revisits on seeds 1-3 94.4 / 2.5 / 3.1 % (mean). Session 21,
+    0.2 without revisits on seeds 1-3: 94.2 / 2.2 / 3.7 % at 400k steps, 95.7 / 1.6 / 2.7 % trained on
+    to 600k (the paper bar). 0.3 stays the default until that is timed alone and liveline has run
+    with 0.2."""
     total_steps: int = 400_000
     """Environment steps to train for, as both shipped policies. With the session-12 defaults 400k took
     40 min (paper, seed 2: 2,416 s) with a second training run on the other core of this 2-core machine,
-    and 65-66 min with three runs on the two; eval.csv's wall_s shows where a run stood when."""
+    and 65-66 min with three runs on the two; eval.csv's wall_s shows where a run stood when. Paper
+    with `clearance_floor` 0.2 went from 94.2 to 95.7 % success (3 seeds, session 21) trained on from
+    400k to 600k, 78-81 min a run beside a second one; `--resume RUN --total-steps N` extends a run."""
     learning_starts: int = 5_000
     """Steps of warm-up actions (demonstrations or uniformly random) before updates begin."""
     demo_steps: int = 20_000
