@@ -255,10 +255,9 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None, extend_to: int 
         if "code_version" in earlier:
             meta["code_version"] = earlier["code_version"]
         meta["resumed_at"] = [*earlier.get("resumed_at", []), code_version()]
-        if extend_to is not None:  # the budgets it ran under, oldest first
-            meta["extended_from"] = [*earlier.get("extended_from", []), extended_from]
-        elif "extended_from" in earlier:
-            meta["extended_from"] = earlier["extended_from"]
+        budgets = [*earlier.get("extended_from", []), *([extended_from] if extend_to is not None else [])]
+        if budgets:  # the budgets it ran under before this one, oldest first
+            meta["extended_from"] = budgets
     atomic_write_text(out / "config.json", json.dumps(meta, indent=1))
 
     # -- set-up ------------------------------------------------------------------------------

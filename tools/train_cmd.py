@@ -55,9 +55,11 @@ def recorded_config(run: Path):
 
 
 def _resume_options(run: Path, config_path: str | None, argv: list[str]):
-    """`--resume RUN [--total-steps N]`: the run's recorded config and the budget to extend it to
-    (None: the recorded one). Anything else would be silently ignored, as the checkpoint's config
-    rules, so it is refused."""
+    """`--resume RUN [--total-steps N]`: the run's recorded config (with the new budget, for the
+    progress bar) and the budget to extend it to (None: the recorded one). Anything else would be
+    silently ignored, as the checkpoint's config rules, so it is refused."""
+    import dataclasses
+
     from learn.config import ConfigError
 
     total, rest = _pop_option(argv, "--total-steps")
@@ -72,7 +74,7 @@ def _resume_options(run: Path, config_path: str | None, argv: list[str]):
         steps = int(total.replace("_", ""))
     except ValueError:
         raise ConfigError(f"--total-steps must be a whole number of steps, not {total!r}") from None
-    return recorded_config(run), steps
+    return dataclasses.replace(recorded_config(run), total_steps=steps), steps
 
 
 def train_main(argv: list[str]) -> int:
@@ -106,8 +108,7 @@ def train_main(argv: list[str]) -> int:
         TimeRemainingColumn(),
         console=console,
     ) as bar:
-        total = extend_to or cfg.total_steps
-        task = bar.add_task(f"{cfg.algo} {cfg.family}/{cfg.mode} seed {cfg.seed}", total=total, info="")
+        task = bar.add_task(f"{cfg.algo} {cfg.family}/{cfg.mode} seed {cfg.seed}", total=cfg.total_steps, info="")
 
         def progress(d: dict) -> None:
             if "selecting" in d:
