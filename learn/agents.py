@@ -35,11 +35,29 @@ def _t(x: np.ndarray) -> torch.Tensor:
 @torch.no_grad()
 def soft_update(target: torch.nn.Module, source: torch.nn.Module, tau: float) -> None:
     """target <- (1 - tau) target + tau source, in one fused call per module; buffers copied."""
-    tp, sp = list(target.parameters()), list(source.parameters())
-    torch._foreach_mul_(tp, 1.0 - tau)
-    torch._foreach_add_(tp, sp, alpha=tau)
-    for tb, sb in zip(target.buffers(), source.buffers()):
-        tb.copy_(sb)
+    Polyak([(target, source)], tau)()
+
+
+class Polyak:
+    """target <- (1 - tau) target + tau source over fixed pairs of modules, buffers copied.
+
+    The parameter and buffer lists are gathered once: walking the modules for them cost about as much
+    as the fused arithmetic (~0.1 ms a pair, three pairs every update). `load_state_dict` copies into
+    the same tensors, so the lists stay valid across a resume."""
+
+    def __init__(self, pairs: list[tuple[torch.nn.Module, torch.nn.Module]], tau: float) -> None:
+        self.tau = tau
+        self._targets = [p for t, _ in pairs for p in t.parameters()]
+        self._sources = [p for _, s in pairs for p in s.parameters()]
+        self._target_buffers = [b for t, _ in pairs for b in t.buffers()]
+        self._source_buffers = [b for _, s in pairs for b in s.buffers()]
+
+    @torch.no_grad()
+    def __call__(self) -> None:
+        torch._foreach_mul_(self._targets, 1.0 - self.tau)
+        torch._foreach_add_(self._targets, self._sources, alpha=self.tau)
+        for tb, sb in zip(self._target_buffers, self._source_buffers):
+            tb.copy_(sb)
 
 
 def _adam(params, lr: float) -> torch.optim.Optimizer:
@@ -96,11 +114,19 @@ class DDPGAgent:
         self.actor_target = copy.deepcopy(self.actor)
         self.critic_target = copy.deepcopy(self.critic)
         self.critic2_target = copy.deepcopy(self.critic2) if self.critic2 is not None else None
+        if self.critic2_target is not None:  # both copy the one online normalizer in the same soft update,
+            self.critic2_target.norm = self.critic_target.norm  # so one module holds it, as online
         self.actor_opt = _adam(self.actor.parameters(), actor_lr)
         critic_params = list(self.critic.parameters())
         if self.critic2 is not None:
             critic_params += list(self.critic2.parameters())
         self.critic_opt = _adam(critic_params, critic_lr)
+        self._critic_params = list(self.critic.parameters())  # frozen for the actor step
+        self._polyak_actor = Polyak([(self.actor_target, self.actor)], tau)
+        critic_pairs = [(self.critic_target, self.critic)]
+        if self.critic2 is not None:
+            critic_pairs.append((self.critic2_target, self.critic2))
+        self._polyak_critics = Polyak(critic_pairs, tau)
         # Actions live in the task's normalized units, |a| <= the actor's cap in that state; the noise
         # is given per unit of cap and scales with it (near the target, with the approach slowdown).
         self.gamma, self.tau, self.noise_std = gamma, tau, noise_std
@@ -115,20 +141,25 @@ class DDPGAgent:
 
     def observe(self, obs: np.ndarray) -> None:
         """Update the observation statistics from a batch of raw observations (targets follow in
-        `soft_update`, which copies buffers)."""
+        the soft updates, which copy buffers)."""
         self.actor.norm.update(_t(np.atleast_2d(obs)))
 
     @torch.inference_mode()
     def act(self, obs: np.ndarray, rng: np.random.Generator, explore: bool) -> np.ndarray:
         """The online actor's action with exploration noise, or the deployed policy's without."""
         if explore:
-            return self.explore(obs, self.actor.normalized(_t(obs)[None])[0].numpy(), rng)
+            x = _t(obs)[None]
+            cap = self.actor.cap(x)  # once, for the action and its noise
+            action = (self.actor.fraction_of_cap(x) * cap)[0].numpy()
+            return self._noisy(action, float(cap[0, 0]), rng)
         return self.policy.normalized(_t(obs)[None])[0].numpy()
 
     @torch.inference_mode()
     def explore(self, obs: np.ndarray, action: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """`action` with Gaussian exploration noise, held to the actor's cap in the state of `obs`."""
-        cap = float(self.actor.cap(_t(obs)[None])[0, 0])
+        return self._noisy(action, float(self.actor.cap(_t(obs)[None])[0, 0]), rng)
+
+    def _noisy(self, action: np.ndarray, cap: float, rng: np.random.Generator) -> np.ndarray:
         return np.clip(action + rng.normal(scale=self.noise_std * cap, size=action.shape), -cap, cap)
 
     def update(self, batch: Batch, demos: Batch | None = None) -> tuple[dict[str, float], np.ndarray]:
@@ -143,21 +174,23 @@ class DDPGAgent:
         nxt, done, w = _t(batch.next_obs), _t(batch.done), _t(batch.weights)
         discount = self.gamma ** _t(batch.steps)  # gamma^m for an m-step transition (learn.nstep)
         with torch.no_grad():
-            a_next = self.actor_target.normalized(nxt)
+            cap = self.actor_target.cap(nxt)  # once, for the action and its noise (= `normalized`)
+            a_next = self.actor_target.fraction_of_cap(nxt) * cap
             if self.target_noise > 0:
-                cap = self.actor_target.cap(nxt)
                 eps = torch.randn_like(a_next) * self.target_noise
                 eps = eps.clamp(-self.target_noise_clip, self.target_noise_clip)
                 a_next = torch.maximum(torch.minimum(a_next + eps * cap, cap), -cap)
-            q_next = self.critic_target(nxt, a_next)
+            z_next = self.critic_target.norm(nxt)  # the twin targets share one normalizer
+            q_next = self.critic_target.from_normalized(z_next, a_next)
             if self.critic2_target is not None:
-                q_next = torch.minimum(q_next, self.critic2_target(nxt, a_next))
+                q_next = torch.minimum(q_next, self.critic2_target.from_normalized(z_next, a_next))
             y = rew + discount * (1.0 - done) * q_next
-        q = self.critic(obs, act)
+        z = self.critic.norm(obs)  # the actor's normalizer, shared by both critics: normalized once
+        q = self.critic.from_normalized(z, act)
         td = y - q
         critic_loss = (w * td.pow(2)).mean()
         if self.critic2 is not None:
-            critic_loss = critic_loss + (w * (y - self.critic2(obs, act)).pow(2)).mean()
+            critic_loss = critic_loss + (w * (y - self.critic2.from_normalized(z, act)).pow(2)).mean()
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
@@ -165,10 +198,11 @@ class DDPGAgent:
         stats = {"critic_loss": critic_loss.item(), "q_mean": q.detach().mean().item()}
 
         if self.n_updates % self.policy_delay == 0:
-            self.critic.requires_grad_(False)  # the actor step needs dQ/da, not the critic's own gradients
+            for p in self._critic_params:  # the actor step needs dQ/da, not the critic's own gradients
+                p.requires_grad_(False)
             # The regularizers weigh the action in units of the cap, alike near the target and far from it.
-            u = self.actor.fraction_of_cap(obs)
-            q_pi = self.critic(obs, u * self.actor.cap(obs))
+            u = self.actor.net(z)  # = fraction_of_cap(obs), on the shared normalized batch
+            q_pi = self.critic.from_normalized(z, u * self.actor.cap(obs))
             actor_loss = -q_pi.mean()
             if self.action_l2 > 0:
                 l2 = u.pow(2).mean()
@@ -189,12 +223,11 @@ class DDPGAgent:
             self.actor_opt.zero_grad(set_to_none=True)
             actor_loss.backward()
             self.actor_opt.step()
-            self.critic.requires_grad_(True)
+            for p in self._critic_params:
+                p.requires_grad_(True)
             stats["actor_loss"] = actor_loss.item()
-            soft_update(self.actor_target, self.actor, self.tau)
-        soft_update(self.critic_target, self.critic, self.tau)
-        if self.critic2 is not None:
-            soft_update(self.critic2_target, self.critic2, self.tau)
+            self._polyak_actor()
+        self._polyak_critics()
         return stats, td.detach().numpy()
 
     def modules(self) -> dict[str, torch.nn.Module]:
@@ -226,6 +259,7 @@ class DQNAgent:
         self.q = QNetwork(obs_size, hidden, discrete_actions())
         self.q_target = copy.deepcopy(self.q)
         self.opt = _adam(self.q.parameters(), lr)
+        self._polyak = Polyak([(self.q_target, self.q)], tau)
         self.gamma, self.tau, self.epsilon = gamma, tau, epsilon
         self.n_updates = 0
         """Updates so far (as DDPGAgent's; restored on resume)."""
@@ -263,7 +297,7 @@ class DQNAgent:
         torch.nn.utils.clip_grad_norm_(self.q.parameters(), 10.0)
         self.opt.step()
         self.n_updates += 1
-        soft_update(self.q_target, self.q, self.tau)
+        self._polyak()
         return {"q_loss": loss.item(), "q_mean": q.detach().mean().item()}, td.detach().numpy()
 
     def modules(self) -> dict[str, torch.nn.Module]:

@@ -9,7 +9,6 @@ checkpoint intact and never a half-written one.
 
 from __future__ import annotations
 
-import io
 import json
 from pathlib import Path
 from typing import Any
@@ -17,7 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from core.io import atomic_write_bytes
+from core.io import atomic_writer
 from core.observation import LAYOUT, ObservationLayout
 from core.robot import ROBOT_ID
 
@@ -29,8 +28,9 @@ class CheckpointError(ValueError):
 
 
 def _to_tensors(d: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-    # np.array, not np.ascontiguousarray: the latter turns 0-d scalars (counters) into 1-d arrays.
-    return {k: torch.from_numpy(np.array(v, order="C")) for k, v in d.items()}
+    # np.asarray, not np.ascontiguousarray: the latter turns 0-d scalars (counters) into 1-d arrays.
+    # No copy of what is already contiguous: the tensors share the arrays' memory while they are written.
+    return {k: torch.from_numpy(np.asarray(v, order="C")) for k, v in d.items()}
 
 
 def _to_numpy(d: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
@@ -96,9 +96,10 @@ def save_checkpoint(
         "demos": _to_tensors(demos) if demos is not None else {},
         "loop": loop or {},
     }
-    buf = io.BytesIO()
-    torch.save(payload, buf)
-    atomic_write_bytes(Path(path), buf.getvalue())
+    # Streamed into the file: a full 1M-transition buffer is ~770 MB, and an in-memory copy first
+    # cost about a second and as much memory again.
+    with atomic_writer(Path(path)) as f:
+        torch.save(payload, f)
 
 
 def load_checkpoint(path: Path, *, older_layout_ok: bool = False) -> dict[str, Any]:

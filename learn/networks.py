@@ -131,7 +131,12 @@ class Critic(nn.Module):
         self.net = mlp([obs_size + n_joints, *hidden, 1], layer_norm=layer_norm)
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([self.norm(obs), action], dim=-1)).squeeze(-1)
+        return self.from_normalized(self.norm(obs), action)
+
+    def from_normalized(self, z: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Q of already normalized observations (`self.norm(obs)`), for callers that share one
+        normalized batch between networks with the same statistics."""
+        return self.net(torch.cat([z, action], dim=-1)).squeeze(-1)
 
 
 def discrete_actions(n_joints: int = 6, speed: float = 0.6) -> torch.Tensor:

@@ -76,9 +76,11 @@ class TransitionStorage:
         return {k: v[indices] for k, v in self.data.items()}
 
     def state(self) -> dict[str, np.ndarray]:
+        """Views of the filled part of the live arrays, not copies (a full buffer is ~770 MB):
+        write them out before the buffer changes."""
         n = self.size
         return {
-            **{f"data/{k}": v[:n].copy() if n < self.capacity else v.copy() for k, v in self.data.items()},
+            **{f"data/{k}": v[:n] for k, v in self.data.items()},
             "cursor": np.array(self.cursor),
             "size": np.array(self.size),
         }

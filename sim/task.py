@@ -31,6 +31,8 @@ from core.smoothing import JerkLimitedSmoother, SmoothStatus
 from sim.episodes import EpisodeSource
 from sim.mjcf import build_mjcf
 
+_NEG_DQ_MAX_RAD_S = -DQ_MAX_RAD_S
+
 
 class Outcome(IntEnum):
     """How an episode ended (RUNNING while it goes on). CLEARANCE counts as a collision in tables."""
@@ -293,9 +295,11 @@ class LiveLineReach(base.Task):
         self._watch_tip(physics)
         k = min(self._plan_k, len(self._plan_feed) - 1)
         self._plan_k += 1
-        # velocity input = setpoint velocity + gain x (setpoint - measured position)
-        v = self._plan_feed[k] - DRIVE_POSITION_GAIN_PER_S * physics.data.qpos[:N_JOINTS]
-        np.clip(v, -DQ_MAX_RAD_S, DQ_MAX_RAD_S, out=physics.data.ctrl)
+        d = physics.data.ptr  # raw MjData and two ufuncs: this runs 25 times a control step, and
+        # dm_control's named access and np.clip's wrapper cost more than the arithmetic
+        # velocity input = setpoint velocity + gain x (setpoint - measured position), clipped
+        v = self._plan_feed[k] - DRIVE_POSITION_GAIN_PER_S * d.qpos[:N_JOINTS]
+        np.minimum(np.maximum(v, _NEG_DQ_MAX_RAD_S, out=v), DQ_MAX_RAD_S, out=d.ctrl)
 
     def _watch_tip(self, physics: mujoco.Physics) -> None:
         """Before each physics step: has the tool tip been within the success tolerance? The controller

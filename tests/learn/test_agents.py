@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from core.robot import DQ_MAX_RAD_S
-from learn.agents import DDPGAgent, DQNAgent, soft_update
+from learn.agents import DDPGAgent, DQNAgent, Polyak, soft_update
 from learn.networks import Actor, ObservationNormalizer
 from learn.replay import PrioritizedReplay
 
@@ -139,6 +139,46 @@ def test_soft_update_moves_by_tau_and_copies_buffers():
     for p0, pa, pb in zip(before, a.parameters(), b.parameters()):
         torch.testing.assert_close(pa, 0.75 * p0 + 0.25 * pb)
     assert torch.all(a.norm.mean == 3.0)
+
+
+def test_one_polyak_over_several_pairs_is_a_soft_update_of_each():
+    targets, sources = [Actor(4, (8,)) for _ in range(2)], [Actor(4, (8,)) for _ in range(2)]
+    reference = [Actor(4, (8,)) for _ in range(2)]
+    for r, t in zip(reference, targets):
+        r.load_state_dict(t.state_dict())
+    polyak = Polyak(list(zip(targets, sources)), 0.1)
+    for _ in range(3):
+        polyak()
+        for r, s in zip(reference, sources):
+            soft_update(r, s, 0.1)
+    for r, t in zip(reference, targets):
+        for pr, pt in zip(r.state_dict().values(), t.state_dict().values()):
+            assert torch.equal(pr, pt)
+
+
+def test_the_update_shares_normalized_batches_without_changing_the_td_target():
+    # The update normalizes each batch once for the networks that share statistics (both critics and
+    # the actor; both target critics). Its TD errors must be exactly those of the modules' own forward.
+    torch.manual_seed(3)
+    agent = DDPGAgent(6, (32, 32), 1e-3, 1e-3, 0.9, 0.01, 0.1, twin_critics=True, policy_delay=1)
+    assert agent.critic.norm is agent.actor.norm is agent.critic2.norm
+    assert agent.critic2_target.norm is agent.critic_target.norm
+    buf, rng = _buffer(obs=6)
+    agent.observe(buf.storage.data["obs"][:200])
+    for _ in range(5):  # the targets' statistics now lag and differ from the online ones
+        agent.update(buf.sample(32, rng))
+        agent.observe(buf.storage.data["obs"][200:260] * 2.0)
+    b = buf.sample(32, rng)
+    fields = ("obs", "action", "reward", "next_obs", "done")
+    t = {k: torch.as_tensor(getattr(b, k), dtype=torch.float32) for k in fields}
+    with torch.no_grad():
+        a_next = agent.actor_target.normalized(t["next_obs"])
+        q_next = torch.minimum(agent.critic_target(t["next_obs"], a_next), agent.critic2_target(t["next_obs"], a_next))
+        discount = agent.gamma ** torch.as_tensor(b.steps, dtype=torch.float32)
+        y = t["reward"] + discount * (1.0 - t["done"]) * q_next
+        expected = (y - agent.critic(t["obs"], t["action"])).numpy()
+    _, td = agent.update(b)
+    np.testing.assert_array_equal(td, expected)
 
 
 def test_dqn_acts_from_its_table_and_learns():
