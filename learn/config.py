@@ -66,21 +66,19 @@ class TrainConfig:
     half the paper family's start poses sit from a post. 0.2 (default since session 17) with
     `n_step` 3: paper, 3 seeds, 84.5 -> 89.1 % success and 11.3 -> 6.4 % collision (session 15, last
     networks); liveline, seed 1, 84.5 -> 87.6 % and 14.1 -> 10.0 % (session 16). 0 turns it off."""
-    clearance_floor: float = 0.3
-    """The fraction of the cap left at zero clearance (with `clearance_slowdown_m`). Lower leaves a
-    link closing on a post less speed to hit it with, and more episodes short of the target: paper,
-    seed 1, with `revisit_failures` 0.3, 1,000 paired held-out episodes (session 20), 0.3 -> 0.2 -> 0.1
-    gave 3.4 -> 1.6 -> 1.4 % collision and 2.0 -> 4.2 -> 5.3 % incomplete; 0.2 without revisits
-    95.3 / 1.5 / 3.2 %, but 0.2 with revisits on seeds 1-3 94.4 / 2.5 / 3.1 % (mean). Session 21,
-    0.2 without revisits on seeds 1-3: 94.2 / 2.2 / 3.7 % at 400k steps, 95.7 / 1.6 / 2.7 % trained on
-    to 600k (the paper bar). 0.3 stays the default until that is timed alone and liveline has run
-    with 0.2."""
-    total_steps: int = 400_000
-    """Environment steps to train for, as both shipped policies. With the session-12 defaults 400k took
-    40 min (paper, seed 2: 2,416 s) with a second training run on the other core of this 2-core machine,
-    and 65-66 min with three runs on the two; eval.csv's wall_s shows where a run stood when. Paper
-    with `clearance_floor` 0.2 went from 94.2 to 95.7 % success (3 seeds, session 21) trained on from
-    400k to 600k, 78-81 min a run beside a second one; `--resume RUN --total-steps N` extends a run."""
+    clearance_floor: float | None = None
+    """The fraction of the cap left at zero clearance (with `clearance_slowdown_m`); None: the
+    family's (`FAMILY_DEFAULTS`: paper 0.2, liveline 0.3). Lower leaves a link closing on a post less
+    speed to hit it with, and more episodes short of the target: paper, seed 1, with
+    `revisit_failures` 0.3, 1,000 paired held-out episodes (session 20), 0.3 -> 0.2 -> 0.1 gave
+    3.4 -> 1.6 -> 1.4 % collision and 2.0 -> 4.2 -> 5.3 % incomplete. Paper with 0.2 and no revisits,
+    seeds 1-3 (session 21): 94.2 / 2.2 / 3.7 % at 400k steps, 95.7 / 1.6 / 2.7 % trained on to 600k.
+    Liveline has only been trained with 0.3."""
+    total_steps: int | None = None
+    """Environment steps to train for; None: the family's budget (`FAMILY_DEFAULTS`: paper 600k,
+    liveline 400k), what fits its hour on this 2-core machine. A run alone does ~170 (paper) and ~140
+    (liveline) steps/s, about a quarter fewer with a second run on the other core; eval.csv's wall_s
+    shows where a run stood when. `--resume RUN --total-steps N` trains a finished run on."""
     learning_starts: int = 5_000
     """Steps of warm-up actions (demonstrations or uniformly random) before updates begin."""
     demo_steps: int = 20_000
@@ -252,6 +250,22 @@ PAPER_PRESET: dict[str, Any] = {
 }
 
 
+FAMILY_DEFAULTS: dict[str, dict[str, Any]] = {
+    "paper": {"total_steps": 600_000, "clearance_floor": 0.2},
+    "liveline": {"total_steps": 400_000, "clearance_floor": 0.3},
+}
+"""The options whose default depends on the family (None in TrainConfig until resolved): what each
+family's default command was measured with (docs/results.md). Liveline's 400k steps took 48.7 min
+alone, so its 600k would not fit the hour; it has not been trained with the lower floor."""
+
+
+def with_family_defaults(cfg: TrainConfig) -> TrainConfig:
+    """`cfg` with each option left None set to its family's default (`FAMILY_DEFAULTS`). Resolved
+    once, after the config file and the command line: a file's family may be overridden by a flag."""
+    fill = {k: v for k, v in FAMILY_DEFAULTS.get(cfg.family, {}).items() if getattr(cfg, k) is None}
+    return dataclasses.replace(cfg, **fill) if fill else cfg
+
+
 def apply_preset(cfg: TrainConfig) -> TrainConfig:
     return dataclasses.replace(cfg, **PAPER_PRESET) if cfg.preset == "paper" else cfg
 
@@ -286,7 +300,7 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         if allowed and getattr(cfg, name) not in allowed:
             raise ConfigError(f"{name} = {getattr(cfg, name)!r}: must be one of {', '.join(map(repr, allowed))}")
     for name in ("total_steps", "buffer_size", "batch_size", "eval_episodes", "checkpoint_every_steps"):
-        if getattr(cfg, name) < 1:
+        if getattr(cfg, name) is not None and getattr(cfg, name) < 1:  # None: the family's, resolved later
             raise ConfigError(f"{name} = {getattr(cfg, name)}: must be at least 1")
     if not 0 < cfg.gamma < 1:
         raise ConfigError(f"gamma = {cfg.gamma}: must be in (0, 1)")
@@ -311,7 +325,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         )
     if not 0 < cfg.max_speed_fraction <= 1:
         raise ConfigError(f"max_speed_fraction = {cfg.max_speed_fraction}: must be in (0, 1]")
-    if cfg.clearance_slowdown_m < 0 or not 0 < cfg.clearance_floor <= 1:
+    floor = 1.0 if cfg.clearance_floor is None else cfg.clearance_floor  # None: the family's
+    if cfg.clearance_slowdown_m < 0 or not 0 < floor <= 1:
         raise ConfigError(
             "clearance_slowdown_m must be >= 0 and clearance_floor in (0, 1] "
             f"({cfg.clearance_slowdown_m}, {cfg.clearance_floor})"
@@ -362,6 +377,7 @@ BEFORE_THE_OPTION: dict[str, Any] = {
     "clearance_slowdown_m": 0.0,
     "select_episodes": 0,
     "deployed_actor": "online",
+    "clearance_floor": 0.3,
 }
 """What a run recorded before an option existed trained with: a resumed or evaluated run keeps it
 instead of taking a default that changed since (the reward, hindsight and the command delay did)."""

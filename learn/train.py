@@ -37,7 +37,15 @@ from core.io import atomic_write_bytes, atomic_write_text
 from core.observation import LAYOUT
 from learn.agents import DDPGAgent, DQNAgent
 from learn.checkpoint import CheckpointError, load_checkpoint, restore_rng, rng_state, save_checkpoint
-from learn.config import ConfigError, TrainConfig, apply_preset, from_jsonable, to_jsonable, validate
+from learn.config import (
+    ConfigError,
+    TrainConfig,
+    apply_preset,
+    from_jsonable,
+    to_jsonable,
+    validate,
+    with_family_defaults,
+)
 from learn.evaluate import run_episodes, summarize
 from learn.hindsight import EpisodeTrace, relabel
 from learn.nstep import NStepWindow
@@ -76,7 +84,8 @@ def recorded_meta(out: Path) -> dict:
 
 
 def make_agent(cfg: TrainConfig, n: int = LAYOUT.size):
-    """The agent of `cfg` for observations of `n` floats."""
+    """The agent of `cfg` for observations of `n` floats (options left None take the family's)."""
+    cfg = with_family_defaults(cfg)
     if cfg.algo == "dqn":
         return DQNAgent(n, cfg.hidden, cfg.critic_lr, cfg.gamma, cfg.tau, cfg.dqn_epsilon)
     return DDPGAgent(
@@ -224,7 +233,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None, extend_to: int 
     trains on to that many steps, everything else as recorded; PER's beta then anneals to 1 over
     the new budget, as a run started with it would have. (A run ends mid-episode, so the extension
     starts a new episode where that one was cut off: not a retrace of a run given the larger budget.)"""
-    cfg = validate(apply_preset(cfg))
+    cfg = validate(with_family_defaults(apply_preset(cfg)))
     out = Path(cfg.out)
     counters = {"global_step": 0, "episode": 0, "updates": 0}
     ckpt = None

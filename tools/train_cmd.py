@@ -32,9 +32,10 @@ def parse_train_options(argv: list[str], base=None, prog: str = "hotstick train"
     ConfigError for a bad value (tyro exits for what it cannot parse)."""
     import tyro
 
-    from learn.config import TrainConfig, validate
+    from learn.config import TrainConfig, validate, with_family_defaults
 
-    return validate(tyro.cli(TrainConfig, args=argv, default=base or TrainConfig(), prog=prog))
+    cfg = tyro.cli(TrainConfig, args=argv, default=base or TrainConfig(), prog=prog)
+    return validate(with_family_defaults(cfg))
 
 
 def recorded_config(run: Path):

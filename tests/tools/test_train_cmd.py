@@ -12,3 +12,27 @@ def test_a_run_without_a_readable_config_is_labelled_with_the_defaults(tmp_path:
     assert recorded_config(tmp_path) == TrainConfig(out=tmp_path)
     (tmp_path / "config.json").write_text('{"config": {"no_such_field": 1}}')
     assert recorded_config(tmp_path) == TrainConfig(out=tmp_path)
+
+
+def test_the_family_sets_the_budget_and_the_floor_unless_they_are_given(tmp_path: Path):
+    from learn.config import FAMILY_DEFAULTS, from_jsonable, load_config_file, to_jsonable
+    from tools.train_cmd import parse_train_options
+
+    paper, liveline = parse_train_options([]), parse_train_options(["--family", "liveline"])
+    assert (paper.total_steps, paper.clearance_floor) == (600_000, 0.2)
+    assert (liveline.total_steps, liveline.clearance_floor) == (400_000, 0.3)
+    assert set(FAMILY_DEFAULTS["paper"]) == set(FAMILY_DEFAULTS["liveline"])
+    given = parse_train_options(["--family", "liveline", "--total-steps", "1000", "--clearance-floor", "0.5"])
+    assert (given.total_steps, given.clearance_floor) == (1000, 0.5)
+    # Resolved after the file and the flags: a file's family overridden by a flag takes the flag's.
+    f = tmp_path / "c.toml"
+    f.write_text('family = "paper"\nseed = 7\n')
+    cfg = parse_train_options(["--family", "liveline"], load_config_file(f))
+    assert (cfg.seed, cfg.total_steps, cfg.clearance_floor) == (7, 400_000, 0.3)
+    f.write_text('family = "liveline"\ntotal_steps = 2000\n')
+    cfg = parse_train_options([], load_config_file(f))
+    assert (cfg.total_steps, cfg.clearance_floor) == (2000, 0.3)
+    # A recorded run from before the option trained with the floor of then, whatever its family.
+    old = to_jsonable(TrainConfig(family="paper"))
+    del old["clearance_floor"]
+    assert from_jsonable(old).clearance_floor == 0.3
