@@ -567,6 +567,21 @@ class BenchUpdate(_BenchScript):
 
 
 @dataclass
+class BenchTrain(_BenchScript):
+    """Where a training step's time goes: env step, actor, replay, learning update (tools/bench_train.py)."""
+
+    script: ClassVar[str] = "bench_train"
+    family: Literal["paper", "liveline"] = "paper"
+    """Family whose default config and scenes are timed."""
+    steps: int = 600
+    """Control steps per block (and updates_per_step times as many updates)."""
+    blocks: int = 5
+    """Blocks per part, interleaved."""
+    fill: int = 20_000
+    """Transitions in the buffer before timing."""
+
+
+@dataclass
 class Bench:
     """Benchmarks; each prints medians, p99 and ratios against a peer run in the same process."""
 
@@ -576,6 +591,7 @@ class Bench:
         | Annotated[BenchPolicy, tyro.conf.subcommand("policy")]
         | Annotated[BenchSafety, tyro.conf.subcommand("safety")]
         | Annotated[BenchUpdate, tyro.conf.subcommand("update")]
+        | Annotated[BenchTrain, tyro.conf.subcommand("train")]
     )
 
     def run(self) -> int:
