@@ -266,8 +266,13 @@ def with_family_defaults(cfg: TrainConfig) -> TrainConfig:
     return dataclasses.replace(cfg, **fill) if fill else cfg
 
 
-def apply_preset(cfg: TrainConfig) -> TrainConfig:
-    return dataclasses.replace(cfg, **PAPER_PRESET) if cfg.preset == "paper" else cfg
+def apply_preset(cfg: TrainConfig, given: typing.Iterable[str] = ()) -> TrainConfig:
+    """`cfg` with its preset's values, except for the options named in `given` (set by a config file
+    or a flag: the preset comes before any other option, so those win)."""
+    if cfg.preset != "paper":
+        return cfg
+    kept = set(given)
+    return dataclasses.replace(cfg, **{k: v for k, v in PAPER_PRESET.items() if k not in kept})
 
 
 class ConfigError(ValueError):
@@ -276,6 +281,11 @@ class ConfigError(ValueError):
 
 def load_config_file(path: Path, base: TrainConfig | None = None) -> TrainConfig:
     """TrainConfig from a TOML file: every key must be a field; unknown keys are refused by name."""
+    return read_config_file(path, base)[0]
+
+
+def read_config_file(path: Path, base: TrainConfig | None = None) -> tuple[TrainConfig, set[str]]:
+    """`load_config_file`, and the keys the file names (which a preset must not overwrite)."""
     try:
         raw = tomllib.loads(Path(path).read_text(encoding="utf-8"))
     except OSError as exc:
@@ -290,7 +300,7 @@ def load_config_file(path: Path, base: TrainConfig | None = None) -> TrainConfig
         raw["hidden"] = tuple(raw["hidden"])
     if "out" in raw:
         raw["out"] = Path(raw["out"])
-    return validate(dataclasses.replace(base or TrainConfig(), **raw))
+    return validate(dataclasses.replace(base or TrainConfig(), **raw)), set(raw)
 
 
 def validate(cfg: TrainConfig) -> TrainConfig:

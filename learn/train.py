@@ -40,7 +40,6 @@ from learn.checkpoint import CheckpointError, load_checkpoint, restore_rng, rng_
 from learn.config import (
     ConfigError,
     TrainConfig,
-    apply_preset,
     from_jsonable,
     to_jsonable,
     validate,
@@ -232,8 +231,10 @@ def train(cfg: TrainConfig, resume: bool = False, progress=None, extend_to: int 
     ("selected"). `extend_to` (with `resume`) raises the run's step budget: a finished or killed run
     trains on to that many steps, everything else as recorded; PER's beta then anneals to 1 over
     the new budget, as a run started with it would have. (A run ends mid-episode, so the extension
-    starts a new episode where that one was cut off: not a retrace of a run given the larger budget.)"""
-    cfg = validate(with_family_defaults(apply_preset(cfg)))
+    starts a new episode where that one was cut off: not a retrace of a run given the larger budget.)
+    `cfg` is taken as given: the command applies a preset before the config file and the flags
+    (`tools.train_cmd.parse_train_options`); in code, `apply_preset(TrainConfig(preset="paper"))`."""
+    cfg = validate(with_family_defaults(cfg))
     out = Path(cfg.out)
     counters = {"global_step": 0, "episode": 0, "updates": 0}
     ckpt = None

@@ -27,15 +27,32 @@ def _pop_option(argv: list[str], name: str) -> tuple[str | None, list[str]]:
     return value, out
 
 
-def parse_train_options(argv: list[str], base=None, prog: str = "hotstick train"):
+def flags_named(argv: list[str]) -> set[str]:
+    """The TrainConfig fields a command line sets (`--batch-size 64`, `--n-step=1`, `--no-twin-critics`)."""
+    import dataclasses
+
+    from learn.config import TrainConfig
+
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    out = set()
+    for a in argv:
+        if a.startswith("--"):
+            name = a[2:].split("=", 1)[0].replace("-", "_")
+            out |= {n for n in (name, name.removeprefix("no_")) if n in names}
+    return out
+
+
+def parse_train_options(argv: list[str], base=None, prog: str = "hotstick train", file_keys: set[str] = frozenset()):
     """`hotstick train` options over `base` (the defaults without it), validated: a TrainConfig, or
-    ConfigError for a bad value (tyro exits for what it cannot parse)."""
+    ConfigError for a bad value (tyro exits for what it cannot parse). The preset comes first: it
+    sets its options except those `file_keys` (the config file's) or a flag name; then each option
+    left to the family takes the family's (`learn.config.with_family_defaults`)."""
     import tyro
 
-    from learn.config import TrainConfig, validate, with_family_defaults
+    from learn.config import TrainConfig, apply_preset, validate, with_family_defaults
 
     cfg = tyro.cli(TrainConfig, args=argv, default=base or TrainConfig(), prog=prog)
-    return validate(with_family_defaults(cfg))
+    return validate(with_family_defaults(apply_preset(cfg, given=set(file_keys) | flags_named(argv))))
 
 
 def recorded_config(run: Path):
@@ -83,7 +100,7 @@ def train_main(argv: list[str]) -> int:
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     from learn.checkpoint import CheckpointError
-    from learn.config import ConfigError, TrainConfig, load_config_file
+    from learn.config import ConfigError, TrainConfig, read_config_file
     from learn.train import train
 
     console = Console(stderr=True)
@@ -94,8 +111,8 @@ def train_main(argv: list[str]) -> int:
         if resume:
             cfg, extend_to = _resume_options(Path(resume), config_path, argv)
         else:
-            base = load_config_file(Path(config_path)) if config_path else TrainConfig()
-            cfg = parse_train_options(argv, base)
+            base, file_keys = read_config_file(Path(config_path)) if config_path else (TrainConfig(), set())
+            cfg = parse_train_options(argv, base, file_keys=file_keys)
     except ConfigError as exc:
         print(f"hotstick: {exc}", file=sys.stderr)
         return 2

@@ -36,3 +36,25 @@ def test_the_family_sets_the_budget_and_the_floor_unless_they_are_given(tmp_path
     old = to_jsonable(TrainConfig(family="paper"))
     del old["clearance_floor"]
     assert from_jsonable(old).clearance_floor == 0.3
+
+
+def test_a_preset_comes_before_the_config_file_and_the_flags(tmp_path: Path):
+    from learn.config import PAPER_PRESET, read_config_file
+    from tools.train_cmd import flags_named, parse_train_options
+
+    paper = parse_train_options(["--preset", "paper"])
+    assert all(getattr(paper, k) == v for k, v in PAPER_PRESET.items())
+    # A flag wins over the preset (it used to be overwritten by it without a word).
+    cfg = parse_train_options(["--preset", "paper", "--batch-size", "128", "--twin-critics"])
+    assert (cfg.batch_size, cfg.twin_critics, cfg.buffer_size) == (128, True, PAPER_PRESET["buffer_size"])
+    # So does a config file's key, whether the file or a flag names the preset.
+    f = tmp_path / "c.toml"
+    f.write_text('preset = "paper"\nn_step = 3\n')
+    base, keys = read_config_file(f)
+    cfg = parse_train_options([], base, file_keys=keys)
+    assert (cfg.n_step, cfg.gamma) == (3, PAPER_PRESET["gamma"])
+    f.write_text("n_step = 2\n")
+    base, keys = read_config_file(f)
+    cfg = parse_train_options(["--preset", "paper"], base, file_keys=keys)
+    assert (cfg.n_step, cfg.her_k) == (2, PAPER_PRESET["her_k"])
+    assert flags_named(["--n-step=2", "--no-twin-critics", "--seed", "3", "x"]) == {"n_step", "twin_critics", "seed"}
