@@ -72,8 +72,9 @@ class TrainConfig:
     speed to hit it with, and more episodes short of the target: paper, seed 1, with
     `revisit_failures` 0.3, 1,000 paired held-out episodes (session 20), 0.3 -> 0.2 -> 0.1 gave
     3.4 -> 1.6 -> 1.4 % collision and 2.0 -> 4.2 -> 5.3 % incomplete. Paper with 0.2 and no revisits,
-    seeds 1-3 (session 21): 94.2 / 2.2 / 3.7 % at 400k steps, 95.7 / 1.6 / 2.7 % trained on to 600k.
-    Liveline has only been trained with 0.3."""
+    seeds 1-3 (session 21): 94.2 / 2.2 / 3.7 % at 400k steps, 95.7 / 1.6 / 2.7 % trained on to 600k;
+    paper's default command (0.2, 600k steps), seeds 4 and 5: 96.9 / 1.3 / 1.8 and 96.5 / 1.4 / 2.1 %
+    (session 22). Liveline has only been trained with 0.3."""
     total_steps: int | None = None
     """Environment steps to train for; None: the family's budget (`FAMILY_DEFAULTS`: paper 600k,
     liveline 400k), what fits its hour on this 2-core machine. A run alone does ~170 (paper) and ~140
