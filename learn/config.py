@@ -73,13 +73,14 @@ class TrainConfig:
     `revisit_failures` 0.3, 1,000 paired held-out episodes (session 20), 0.3 -> 0.2 -> 0.1 gave
     3.4 -> 1.6 -> 1.4 % collision and 2.0 -> 4.2 -> 5.3 % incomplete. Paper with 0.2 and no revisits,
     seeds 1-3 (session 21): 94.2 / 2.2 / 3.7 % at 400k steps, 95.7 / 1.6 / 2.7 % trained on to 600k;
-    paper's default command (0.2, 600k steps), seeds 4 and 5: 96.9 / 1.3 / 1.8 and 96.5 / 1.4 / 2.1 %
-    (session 22). Liveline has only been trained with 0.3."""
+    paper's default command (0.2, 600k steps), seeds 4-6: 96.4 / 1.5 / 2.0 % (session 22). Liveline
+    has only been trained with 0.3."""
     total_steps: int | None = None
     """Environment steps to train for; None: the family's budget (`FAMILY_DEFAULTS`: paper 600k,
-    liveline 400k), what fits its hour on this 2-core machine. A run alone does ~170 (paper) and ~140
-    (liveline) steps/s, about a quarter fewer with a second run on the other core; eval.csv's wall_s
-    shows where a run stood when. `--resume RUN --total-steps N` trains a finished run on."""
+    liveline 400k), what fits its hour on this 2-core machine: paper's 600k took 53.0 min alone
+    (session 22, seed 6, 189 steps/s), liveline's 400k 48.7 min alone (session 20, before session
+    22's faster step). A second run on the other core costs each about a quarter; progress.csv's and
+    eval.csv's wall_s show where a run stood when. `--resume RUN --total-steps N` trains a run on."""
     learning_starts: int = 5_000
     """Steps of warm-up actions (demonstrations or uniformly random) before updates begin."""
     demo_steps: int = 20_000
@@ -219,10 +220,11 @@ class TrainConfig:
     """Seed of the validation episodes for `select_episodes`: apart from training seeds, `eval_seed`
     and the held-out seed (30000) the reported figures use."""
     torch_threads: int = 1
-    """Intra-op threads for torch. On this idle 2-core machine 2 threads make an update 1.22x faster
-    (7.71 against 6.30 ms, `tools/bench_update.py`, session 18), and updates are about half of a
-    training step: ~10 % of wall time for one run alone, a loss when two runs share the cores. 1 keeps
-    two runs (a sweep with `--jobs 2`, or a training beside an evaluation) off each other's core."""
+    """Intra-op threads for torch. On this idle 2-core machine 2 threads make an update 1.30x faster
+    (6.96 against 5.36 ms, `tools/bench_update.py`, session 22), and updates are three quarters of a
+    training step; but they give other floating-point results (the same seed would train differently
+    on a machine with another core count), and two runs at once would share the cores. 1 keeps the
+    losses of a seed the same everywhere and two runs (a sweep with `--jobs 2`) off each other's core."""
     extra: dict[str, Any] = field(default_factory=dict)
     """Free-form notes recorded with the run (not used by training)."""
 
@@ -256,8 +258,9 @@ FAMILY_DEFAULTS: dict[str, dict[str, Any]] = {
     "liveline": {"total_steps": 400_000, "clearance_floor": 0.3},
 }
 """The options whose default depends on the family (None in TrainConfig until resolved): what each
-family's default command was measured with (docs/results.md). Liveline's 400k steps took 48.7 min
-alone, so its 600k would not fit the hour; it has not been trained with the lower floor."""
+family's default command was measured with (docs/results.md): paper's 600k at 0.2 gave 96.4 / 1.5 /
+2.0 % over seeds 4-6 and took 53.0 min alone; liveline's 400k took 48.7 min alone, so its 600k would
+not fit the hour, and it has not been trained with the lower floor."""
 
 
 def with_family_defaults(cfg: TrainConfig) -> TrainConfig:
