@@ -27,32 +27,24 @@ def _pop_option(argv: list[str], name: str) -> tuple[str | None, list[str]]:
     return value, out
 
 
-def flags_named(argv: list[str]) -> set[str]:
-    """The TrainConfig fields a command line sets (`--batch-size 64`, `--n-step=1`, `--no-twin-critics`)."""
-    import dataclasses
-
-    from learn.config import TrainConfig
-
-    names = {f.name for f in dataclasses.fields(TrainConfig)}
-    out = set()
-    for a in argv:
-        if a.startswith("--"):
-            name = a[2:].split("=", 1)[0].replace("-", "_")
-            out |= {n for n in (name, name.removeprefix("no_")) if n in names}
-    return out
-
-
 def parse_train_options(argv: list[str], base=None, prog: str = "hotstick train", file_keys: set[str] = frozenset()):
     """`hotstick train` options over `base` (the defaults without it), validated: a TrainConfig, or
-    ConfigError for a bad value (tyro exits for what it cannot parse). The preset comes first: it
-    sets its options except those `file_keys` (the config file's) or a flag name; then each option
-    left to the family takes the family's (`learn.config.with_family_defaults`)."""
+    ConfigError for a bad value (tyro exits for what it cannot parse). The preset comes first: its
+    values go under `base` except for `file_keys` (what the config file set), and the flags are
+    parsed over that; then each option left to the family takes the family's
+    (`learn.config.with_family_defaults`)."""
+    import dataclasses
+
     import tyro
 
     from learn.config import TrainConfig, apply_preset, validate, with_family_defaults
 
-    cfg = tyro.cli(TrainConfig, args=argv, default=base or TrainConfig(), prog=prog)
-    return validate(with_family_defaults(apply_preset(cfg, given=set(file_keys) | flags_named(argv))))
+    base = base or TrainConfig()
+    cfg = tyro.cli(TrainConfig, args=argv, default=base, prog=prog)
+    if cfg.preset != "default":  # parse the flags again, over the preset's values
+        layered = apply_preset(dataclasses.replace(base, preset=cfg.preset), given=file_keys)
+        cfg = tyro.cli(TrainConfig, args=argv, default=layered, prog=prog)
+    return validate(with_family_defaults(cfg))
 
 
 def recorded_config(run: Path):

@@ -40,7 +40,7 @@ def test_the_family_sets_the_budget_and_the_floor_unless_they_are_given(tmp_path
 
 def test_a_preset_comes_before_the_config_file_and_the_flags(tmp_path: Path):
     from learn.config import PAPER_PRESET, read_config_file
-    from tools.train_cmd import flags_named, parse_train_options
+    from tools.train_cmd import parse_train_options
 
     paper = parse_train_options(["--preset", "paper"])
     assert all(getattr(paper, k) == v for k, v in PAPER_PRESET.items())
@@ -57,4 +57,3 @@ def test_a_preset_comes_before_the_config_file_and_the_flags(tmp_path: Path):
     base, keys = read_config_file(f)
     cfg = parse_train_options(["--preset", "paper"], base, file_keys=keys)
     assert (cfg.n_step, cfg.her_k) == (2, PAPER_PRESET["her_k"])
-    assert flags_named(["--n-step=2", "--no-twin-critics", "--seed", "3", "x"]) == {"n_step", "twin_critics", "seed"}
