@@ -43,8 +43,37 @@ def episodes_to_converge(success: np.ndarray, window: int = 50, threshold: float
     return int(last_bad[-1] + 2) if last_bad.size else window
 
 
-def plot_curves(runs_by_algo: dict[str, list[Path]], key: str, out: Path, window: int = 50) -> None:
-    """Mean over seeds of the trailing `key` (return or success), shaded by the spread across seeds."""
+def mean_curve(
+    runs: list[Path], key: str, window: int = 50, against: str = "episode", points: int = 400
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The trailing `key` (return or success) of each run, as mean and spread across runs.
+
+    Against "episode", the runs are cut to the shortest. Against "step", each run's curve is read at
+    common environment steps (within every run's span): algorithms whose episodes differ in length
+    are then compared at the same budget of experience, which episodes do not give.
+    """
+    data = [read_progress(r) for r in runs]
+    curves = [moving_average(d[key], window) for d in data if len(d[key])]
+    if not curves:
+        return np.zeros(0), np.zeros(0), np.zeros(0)
+    if against == "episode":
+        n = min(len(c) for c in curves)
+        stack = np.stack([c[:n] for c in curves])
+        x = np.arange(1, n + 1)
+    elif against == "step":
+        steps = [d["step"] for d in data if len(d[key])]
+        x = np.linspace(max(s[0] for s in steps), min(s[-1] for s in steps), points)
+        stack = np.stack([np.interp(x, s, c) for s, c in zip(steps, curves, strict=True)])
+    else:
+        raise ValueError(f"against must be 'episode' or 'step', not {against!r}")
+    return x, stack.mean(0), stack.std(0)
+
+
+def plot_curves(
+    runs_by_algo: dict[str, list[Path]], key: str, out: Path, window: int = 50, against: str = "episode"
+) -> None:
+    """Mean over seeds of the trailing `key` (return or success), shaded by the spread across seeds,
+    against training episodes (the paper's figures) or environment steps."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -54,17 +83,13 @@ def plot_curves(runs_by_algo: dict[str, list[Path]], key: str, out: Path, window
     for algo, runs in runs_by_algo.items():
         # A run without a training log (a shipped policy entered for its evaluation) has no curve.
         runs = [r for r in runs if (Path(r) / "progress.csv").exists()]
-        curves = [moving_average(read_progress(r)[key], window) for r in runs]
-        n = min((len(c) for c in curves), default=0)
-        if n == 0:
+        x, mean, std = mean_curve(runs, key, window, against)
+        if len(x) == 0:
             continue
-        stack = np.stack([c[:n] for c in curves])
-        mean, std = stack.mean(0), stack.std(0)
-        x = np.arange(1, n + 1)
-        ax.plot(x, mean, label=f"{algo} ({len(runs)} seeds)")
+        ax.plot(x, mean, label=f"{algo} ({len(runs)} seed{'' if len(runs) == 1 else 's'})")
         ax.fill_between(x, mean - std, mean + std, alpha=0.2)
-    ax.set_xlabel("training episode")
-    ax.set_ylabel({"return": "episode return", "success": "success rate"}[key] + f" (trailing {window})")
+    ax.set_xlabel({"episode": "training episode", "step": "environment step"}[against])
+    ax.set_ylabel({"return": "episode return", "success": "success rate"}[key] + f" (trailing {window} episodes)")
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()

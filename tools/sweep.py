@@ -188,7 +188,9 @@ def sweep(
         lines.append(f"| {algo} | " + " | ".join(cells) + " |")
     plot_curves(runs, "return", out / "reward.png")
     plot_curves(runs, "success", out / "success.png")
-    lines += ["", "![reward](reward.png) ![success](success.png)", ""]
+    # The algorithms' episodes differ in length, so the same step budget is a different episode count.
+    plot_curves(runs, "success", out / "success-by-step.png", against="step")
+    lines += ["", "![reward](reward.png) ![success](success.png) ![success by step](success-by-step.png)", ""]
     atomic_write_text(out / "sweep.md", "\n".join(lines))
     atomic_write_text(out / "sweep.json", json.dumps(report, indent=1))
     print("\n".join(lines))

@@ -27,6 +27,7 @@ def test_a_tiny_sweep_trains_evaluates_and_tabulates(tmp_path):
     md = (out / "sweep.md").read_text()
     assert "| per-ddpg |" in md and "| ddpg |" in md
     assert (out / "reward.png").stat().st_size > 5000 and (out / "success.png").exists()
+    assert (out / "success-by-step.png").stat().st_size > 5000
     # Resumable: a second call finds every run done and only rebuilds the tables.
     assert main(args) == 0
 
