@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -44,7 +45,7 @@ def episodes_to_converge(success: np.ndarray, window: int = 50, threshold: float
 
 
 def mean_curve(
-    runs: list[Path], key: str, window: int = 50, against: str = "episode", points: int = 400
+    runs: list[Path], key: str, window: int = 50, against: Literal["episode", "step"] = "episode", points: int = 400
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The trailing `key` (return or success) of each run, as mean and spread across runs.
 
@@ -70,7 +71,11 @@ def mean_curve(
 
 
 def plot_curves(
-    runs_by_algo: dict[str, list[Path]], key: str, out: Path, window: int = 50, against: str = "episode"
+    runs_by_algo: dict[str, list[Path]],
+    key: str,
+    out: Path,
+    window: int = 50,
+    against: Literal["episode", "step"] = "episode",
 ) -> None:
     """Mean over seeds of the trailing `key` (return or success), shaded by the spread across seeds,
     against training episodes (the paper's figures) or environment steps."""
