@@ -53,8 +53,8 @@ def mean_curve(
     common environment steps (within every run's span): algorithms whose episodes differ in length
     are then compared at the same budget of experience, which episodes do not give.
     """
-    data = [read_progress(r) for r in runs]
-    curves = [moving_average(d[key], window) for d in data if len(d[key])]
+    data = [d for d in map(read_progress, runs) if len(d[key])]
+    curves = [moving_average(d[key], window) for d in data]
     if not curves:
         return np.zeros(0), np.zeros(0), np.zeros(0)
     if against == "episode":
@@ -62,9 +62,8 @@ def mean_curve(
         stack = np.stack([c[:n] for c in curves])
         x = np.arange(1, n + 1)
     elif against == "step":
-        steps = [d["step"] for d in data if len(d[key])]
-        x = np.linspace(max(s[0] for s in steps), min(s[-1] for s in steps), points)
-        stack = np.stack([np.interp(x, s, c) for s, c in zip(steps, curves, strict=True)])
+        x = np.linspace(max(d["step"][0] for d in data), min(d["step"][-1] for d in data), points)
+        stack = np.stack([np.interp(x, d["step"], c) for d, c in zip(data, curves, strict=True)])
     else:
         raise ValueError(f"against must be 'episode' or 'step', not {against!r}")
     return x, stack.mean(0), stack.std(0)
