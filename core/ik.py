@@ -10,8 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.kinematics import Kinematics
-from core.robot import Q_MAX_RAD, Q_MIN_RAD
+from hotstick.core.kinematics import Kinematics
+from hotstick.core.robot import Q_MAX_RAD, Q_MIN_RAD
 
 
 @dataclass(frozen=True)

@@ -12,8 +12,8 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from core.compiled import CompiledFunction
-from core.robot import DH_A_M, DH_ALPHA_RAD, DH_D_M, N_JOINTS, Capsule, RobotDescription
+from hotstick.core.compiled import CompiledFunction
+from hotstick.core.robot import DH_A_M, DH_ALPHA_RAD, DH_D_M, N_JOINTS, Capsule, RobotDescription
 
 
 def dh_transform(q: ca.SX, d: float, a: float, alpha: float) -> ca.SX:

@@ -24,17 +24,19 @@ from typing import Any, ClassVar
 import casadi as ca
 import numpy as np
 
-from core.compiled import CompiledFunction
-from core.geometry import CasadiOps, closest_parameters
-from core.kinematics import Kinematics, SymbolicArm
-from core.robot import N_JOINTS
-from core.scene import SceneGeometry
+from hotstick.core.compiled import CompiledFunction
+from hotstick.core.geometry import CasadiOps, closest_parameters
+from hotstick.core.kinematics import Kinematics, SymbolicArm
+from hotstick.core.robot import N_JOINTS
+from hotstick.core.scene import SceneGeometry
 
 RANGE_M = 1.5
 """Distances and vectors beyond this are reported as this far: the policy needs nearby hazards."""
 N_ARM = 7
 N_CAPS = N_ARM + 1
-_FAR_M = 1e3  # stands for "no such hazard" inside the graph
+NO_HAZARD_M = 1e3
+"""Stands for "no such hazard" where a finite distance is needed: inside the graph, and as the margin
+reported for a scene without energized conductors (whose true margin is +inf)."""
 _FREE = (0, 2, 3)  # inputs that change every call: q, dq, target
 
 
@@ -179,12 +181,12 @@ def _build_function(arm: SymbolicArm, n_cond: int, n_obst: int) -> ca.Function:
             if n_cond:
                 m, v = _nearest([(dist[i, j] - clearance, vec[j]) for j in range(n_cond)])
             else:
-                m, v = ca.SX(_FAR_M), ca.SX.zeros(3)
+                m, v = ca.SX(NO_HAZARD_M), ca.SX.zeros(3)
             margins.append(m)
             c_vecs.append(v)
         cands = [(dist[i, j], vec[j]) for j in range(n_cond, n_cond + n_obst)]
         if i == N_ARM:
-            cands += [(dist[i, j] + _FAR_M * tool_skip[j], vec[j]) for j in range(n_cond)]
+            cands += [(dist[i, j] + NO_HAZARD_M * tool_skip[j], vec[j]) for j in range(n_cond)]
         a, b = pts[2 * i, :], pts[2 * i + 1, :]
         low = ca.fmin(a[2], b[2])
         cands.append((low - radius, ca.vertcat(0.0, 0.0, -low)))

@@ -18,8 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from core.clearance import ClearanceError, minimum_approach_distance_m
-from core.robot import Q_MAX_RAD, Q_MIN_RAD, ToolSpec
+from hotstick.core.clearance import ClearanceError, minimum_approach_distance_m
+from hotstick.core.robot import Q_MAX_RAD, Q_MIN_RAD, ToolSpec
 
 SCHEMA_ID = "hotstick.scenario/1"
 DEFAULT_POSITION_UNCERTAINTY_M = 0.02
@@ -162,7 +162,7 @@ def region_of(target_xyz: np.ndarray) -> int:
 @lru_cache(maxsize=1)
 def json_schema() -> dict[str, Any]:
     """The JSON Schema of the format, as shipped with the package."""
-    text = resources.files("core").joinpath("scenario.schema.json").read_text(encoding="utf-8")
+    text = resources.files(__package__).joinpath("scenario.schema.json").read_text(encoding="utf-8")
     return json.loads(text)
 
 
@@ -302,7 +302,7 @@ def parse_scenario(raw: Any, source: str = "<scenario>") -> Scenario:
 
 
 def _nearest_conductor(target: np.ndarray, conductors: list[Conductor]) -> str:
-    from core.geometry import point_segment_distance
+    from hotstick.core.geometry import point_segment_distance
 
     segs = np.stack([np.stack([c.p0, c.p1]) for c in conductors])
     return conductors[int(np.argmin(point_segment_distance(target, segs)))].name
@@ -337,6 +337,6 @@ def load_scenario(path: str | Path) -> Scenario:
 
 def save_scenario(scenario: Scenario, path: str | Path) -> None:
     """Write a scenario as JSON, atomically (a temporary file renamed into place)."""
-    from core.io import atomic_write_text
+    from hotstick.core.io import atomic_write_text
 
     atomic_write_text(Path(path), json.dumps(scenario.to_dict(), indent=1) + "\n")

@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.geometry import box_enclosing_capsule
-from core.scenario import Scenario
+from hotstick.core.geometry import box_enclosing_capsule
+from hotstick.core.scenario import Scenario
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,7 @@ from enum import IntEnum
 import numpy as np
 import ruckig
 
-from core.robot import DDDQ_MAX_RAD_S3, DDQ_MAX_RAD_S2, DQ_MAX_RAD_S, N_JOINTS
+from hotstick.core.robot import DDDQ_MAX_RAD_S3, DDQ_MAX_RAD_S2, DQ_MAX_RAD_S, N_JOINTS
 
 
 class SmoothStatus(IntEnum):

@@ -21,8 +21,8 @@ import can
 import canopen
 import numpy as np
 
-from core import cia402
-from core.can_frames import (
+from hotstick.core import cia402
+from hotstick.core.can_frames import (
     COMMAND_BASE,
     CONTROLLER_NODE_ID,
     EDS_PATH,
@@ -39,7 +39,7 @@ from core.can_frames import (
     unpack_feedback,
     unpack_velocity,
 )
-from core.robot import N_JOINTS
+from hotstick.core.robot import N_JOINTS
 
 EXPECTED_DEVICE_TYPE = 0x00020192
 EXPECTED_PRODUCT = 0x402
@@ -196,7 +196,9 @@ class CanMaster:
         time.sleep(0.02)
 
     def resume_heartbeat(self) -> None:
-        """Produce the controller's heartbeat (NMT state operational) every heartbeat_ms."""
+        """Produce the controller's heartbeat (NMT state operational) every heartbeat_ms (one task,
+        however often it is called: a re-armed run starts the master again)."""
+        self.pause_heartbeat()
         self._hb_task = self.network.send_periodic(0x700 + CONTROLLER_NODE_ID, bytes([0x05]), self.heartbeat_ms / 1000)
 
     def pause_heartbeat(self) -> None:

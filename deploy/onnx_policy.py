@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from core.observation import LAYOUT, ObservationLayout
-from core.robot import DQ_MAX_RAD_S, N_JOINTS, ROBOT_ID
+from hotstick.core.observation import LAYOUT, ObservationLayout
+from hotstick.core.robot import DQ_MAX_RAD_S, N_JOINTS, ROBOT_ID
 
 POLICY_SCHEMA = "hotstick.policy/1"
 REQUIRED_KEYS = (
@@ -128,6 +128,28 @@ class OnnxPolicy:
         self._binding.bind_cpu_input("obs", self._obs)
         self._binding.bind_output("action", "cpu", 0, np.float32, self._act.shape, self._act.ctypes.data)
         self._limit = DQ_MAX_RAD_S.astype(np.float32)
+
+    @property
+    def algo(self) -> str:
+        """The algorithm that trained the policy, as its metadata says ("onnx" when it does not)."""
+        return self.metadata.get("hotstick.algo", "onnx")
+
+    @property
+    def training_config(self) -> dict | None:
+        """The resolved training config the metadata carries, or None."""
+        raw = self.metadata.get("hotstick.training_config")
+        return json.loads(raw) if raw else None
+
+    def normalized(self, obs: np.ndarray) -> np.ndarray:
+        """The action as the task takes it, each joint's velocity over its speed limit; zeros (hold
+        still) where `infer` refuses the observation or the output."""
+        r = self.infer(np.asarray(obs, np.float32))
+        return r.action_rad_s / DQ_MAX_RAD_S if r.status == PolicyStatus.OK else np.zeros(N_JOINTS)
+
+    @property
+    def action_limit_rad_s(self) -> np.ndarray:
+        """Each joint's speed limit: an output beyond it is refused (`PolicyStatus.NONFINITE_OUTPUT`)."""
+        return self._limit
 
     def _check_io(self, path: Path) -> None:
         ins, outs = self.session.get_inputs(), self.session.get_outputs()

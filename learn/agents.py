@@ -18,14 +18,18 @@ TD errors y - Q returned so the buffer can update priorities. PER-DDPG is DDPG w
 from __future__ import annotations
 
 import copy
-from typing import Literal
+import dataclasses
+from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from learn.networks import Actor, Critic, QNetwork, discrete_actions
-from learn.replay import Batch
+from hotstick.core.observation import LAYOUT
+from hotstick.learn.checkpoint import CheckpointError, load_checkpoint
+from hotstick.learn.config import TrainConfig, from_jsonable, with_family_defaults
+from hotstick.learn.networks import Actor, Critic, QNetwork, discrete_actions
+from hotstick.learn.replay import Batch
 
 
 def _t(x: np.ndarray) -> torch.Tensor:
@@ -71,44 +75,28 @@ def _adam(params, lr: float) -> torch.optim.Optimizer:
 class DDPGAgent:
     """Actor-critic with target networks and Gaussian exploration in normalized action space."""
 
-    def __init__(
-        self,
-        obs_size: int,
-        hidden: tuple[int, ...],
-        actor_lr: float,
-        critic_lr: float,
-        gamma: float,
-        tau: float,
-        noise_std: float,
-        twin_critics: bool = False,
-        critic_layer_norm: bool = False,
-        target_noise: float = 0.0,
-        target_noise_clip: float = 0.5,
-        policy_delay: int = 1,
-        bc_weight: float = 0.0,
-        action_l2: float = 0.0,
-        action_smoothness: float = 0.0,
-        speed_fraction: float = 1.0,
-        approach_slowdown_m: float = 0.0,
-        approach_floor: float = 0.2,
-        clearance_slowdown_m: float = 0.0,
-        clearance_floor: float = 0.3,
-        deployed_actor: Literal["online", "target"] = "online",
-    ) -> None:
-        if deployed_actor not in ("online", "target"):
-            raise ValueError(f"deployed_actor = {deployed_actor!r}: must be 'online' or 'target'")
+    TARGET_NOISE_CLIP = 0.5
+    """Target policy smoothing's noise is clipped to this many units of the actor's cap (TD3's c)."""
+
+    def __init__(self, obs_size: int, cfg: TrainConfig) -> None:
+        """The networks, targets and optimizers of `cfg` (resolved: `learn.config.with_family_defaults`)
+        for observations of `obs_size` floats."""
+        if cfg.deployed_actor not in ("online", "target"):
+            raise ValueError(f"deployed_actor = {cfg.deployed_actor!r}: must be 'online' or 'target'")
+        if cfg.clearance_floor is None:
+            raise ValueError("clearance_floor = None: resolve the family's defaults first (with_family_defaults)")
         self.actor = Actor(
             obs_size,
-            hidden,
-            speed_fraction=speed_fraction,
-            approach_slowdown_m=approach_slowdown_m,
-            approach_floor=approach_floor,
-            clearance_slowdown_m=clearance_slowdown_m,
-            clearance_floor=clearance_floor,
+            cfg.hidden,
+            speed_fraction=cfg.max_speed_fraction,
+            approach_slowdown_m=cfg.approach_slowdown_m,
+            approach_floor=cfg.approach_floor,
+            clearance_slowdown_m=cfg.clearance_slowdown_m,
+            clearance_floor=cfg.clearance_floor,
         )
-        self.critic = Critic(obs_size, hidden, layer_norm=critic_layer_norm)
+        self.critic = Critic(obs_size, cfg.hidden, layer_norm=cfg.critic_layer_norm)
         self.critic.norm = self.actor.norm  # one set of observation statistics, shared
-        self.critic2 = Critic(obs_size, hidden, layer_norm=critic_layer_norm) if twin_critics else None
+        self.critic2 = Critic(obs_size, cfg.hidden, layer_norm=cfg.critic_layer_norm) if cfg.twin_critics else None
         if self.critic2 is not None:
             self.critic2.norm = self.actor.norm
         self.actor_target = copy.deepcopy(self.actor)
@@ -116,27 +104,27 @@ class DDPGAgent:
         self.critic2_target = copy.deepcopy(self.critic2) if self.critic2 is not None else None
         if self.critic2_target is not None:  # both copy the one online normalizer in the same soft update,
             self.critic2_target.norm = self.critic_target.norm  # so one module holds it, as online
-        self.actor_opt = _adam(self.actor.parameters(), actor_lr)
+        self.actor_opt = _adam(self.actor.parameters(), cfg.actor_lr)
         critic_params = list(self.critic.parameters())
         if self.critic2 is not None:
             critic_params += list(self.critic2.parameters())
-        self.critic_opt = _adam(critic_params, critic_lr)
+        self.critic_opt = _adam(critic_params, cfg.critic_lr)
         self._critic_params = list(self.critic.parameters())  # frozen for the actor step
-        self._polyak_actor = Polyak([(self.actor_target, self.actor)], tau)
+        self._polyak_actor = Polyak([(self.actor_target, self.actor)], cfg.tau)
         critic_pairs = [(self.critic_target, self.critic)]
         if self.critic2 is not None:
             critic_pairs.append((self.critic2_target, self.critic2))
-        self._polyak_critics = Polyak(critic_pairs, tau)
+        self._polyak_critics = Polyak(critic_pairs, cfg.tau)
         # Actions live in the task's normalized units, |a| <= the actor's cap in that state; the noise
         # is given per unit of cap and scales with it (near the target, with the approach slowdown).
-        self.gamma, self.tau, self.noise_std = gamma, tau, noise_std
-        self.target_noise, self.target_noise_clip = target_noise, target_noise_clip
-        self.policy_delay = max(1, int(policy_delay))
-        self.bc_weight = bc_weight
-        self.action_l2, self.action_smoothness = action_l2, action_smoothness
+        self.gamma, self.tau, self.noise_std = cfg.gamma, cfg.tau, cfg.exploration_noise
+        self.target_noise, self.target_noise_clip = cfg.target_noise, self.TARGET_NOISE_CLIP
+        self.policy_delay = max(1, int(cfg.policy_delay))
+        self.bc_weight = cfg.demo_bc_weight
+        self.action_l2, self.action_smoothness = cfg.action_l2, cfg.action_smoothness
         self.n_updates = 0
         """Critic updates so far: the phase of the actor's delayed updates (set on resume)."""
-        self.deployed_actor = deployed_actor
+        self.deployed_actor = cfg.deployed_actor
         """Which actor acts when not exploring and is exported: the online one, or its Polyak average."""
 
     def observe(self, obs: np.ndarray) -> None:
@@ -253,14 +241,13 @@ class DDPGAgent:
 class DQNAgent:
     """Q-learning on a discrete action set with a target network and epsilon-greedy exploration."""
 
-    def __init__(
-        self, obs_size: int, hidden: tuple[int, ...], lr: float, gamma: float, tau: float, epsilon: float
-    ) -> None:
-        self.q = QNetwork(obs_size, hidden, discrete_actions())
+    def __init__(self, obs_size: int, cfg: TrainConfig) -> None:
+        """The Q network, its target and optimizer of `cfg` (its `critic_lr`) for `obs_size` floats."""
+        self.q = QNetwork(obs_size, cfg.hidden, discrete_actions())
         self.q_target = copy.deepcopy(self.q)
-        self.opt = _adam(self.q.parameters(), lr)
-        self._polyak = Polyak([(self.q_target, self.q)], tau)
-        self.gamma, self.tau, self.epsilon = gamma, tau, epsilon
+        self.opt = _adam(self.q.parameters(), cfg.critic_lr)
+        self._polyak = Polyak([(self.q_target, self.q)], cfg.tau)
+        self.gamma, self.tau, self.epsilon = cfg.gamma, cfg.tau, cfg.dqn_epsilon
         self.n_updates = 0
         """Updates so far (as DDPGAgent's; restored on resume)."""
         self.n_actions = self.q.actions.shape[0]
@@ -309,3 +296,28 @@ class DQNAgent:
     @property
     def policy(self) -> torch.nn.Module:
         return self.q
+
+
+def make_agent(cfg: TrainConfig, n: int = LAYOUT.size) -> DDPGAgent | DQNAgent:
+    """The agent of `cfg` for observations of `n` floats (options left None take the family's)."""
+    cfg = with_family_defaults(cfg)
+    return DQNAgent(n, cfg) if cfg.algo == "dqn" else DDPGAgent(n, cfg)
+
+
+def load_agent(checkpoint: Path, older_layout_ok: bool = False, actor: str | None = None):
+    """The agent of a checkpoint with its weights (and the config it was trained with). With
+    `older_layout_ok`, an agent of an older observation layout (its `obs_size` floats lead this one's).
+    `actor` ("online" or "target") overrides the deployed actor the run recorded, in the returned config
+    too; CheckpointError for a DQN checkpoint, which has no actor."""
+    ck = load_checkpoint(checkpoint, older_layout_ok=older_layout_ok)
+    cfg = from_jsonable(ck["config"])
+    if actor is not None:
+        if cfg.algo == "dqn":
+            raise CheckpointError(f"{checkpoint}: a dqn checkpoint has no actor to choose (--actor {actor})")
+        cfg = dataclasses.replace(cfg, deployed_actor=actor)
+        ck["config"] = {**ck["config"], "deployed_actor": actor}
+    agent = make_agent(cfg, ck["layout"].size)
+    for k, m in agent.modules().items():
+        if k in ck["modules"]:
+            m.load_state_dict(ck["modules"][k])
+    return agent, cfg, ck

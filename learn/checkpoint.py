@@ -16,9 +16,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from core.io import atomic_writer
-from core.observation import LAYOUT, ObservationLayout
-from core.robot import ROBOT_ID
+from hotstick.core.io import atomic_writer
+from hotstick.core.observation import LAYOUT, ObservationLayout
+from hotstick.core.robot import ROBOT_ID
 
 FORMAT = "hotstick.checkpoint/1"
 

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.episodes import EpisodeSource
-from sim.task import Outcome, TaskConfig, make_env
+from hotstick.sim.episodes import EpisodeSource
+from hotstick.sim.task import Outcome, TaskConfig, make_env
 
 Policy = Callable[[np.ndarray], np.ndarray]
 """Raw observation (float32) -> normalized action in [-1, 1]."""

@@ -22,17 +22,16 @@ import numpy as np
 import onnx
 import torch
 
-from core.io import atomic_write_bytes
-from core.observation import LAYOUT, SLICES
-from core.robot import DQ_MAX_RAD_S, Q_MAX_RAD, Q_MIN_RAD, ROBOT_ID
+from hotstick.core.io import atomic_write_bytes
+from hotstick.core.observation import LAYOUT, SLICES
+from hotstick.core.robot import DQ_MAX_RAD_S, N_JOINTS, Q_MAX_RAD, Q_MIN_RAD, ROBOT_ID
 
 POLICY_SCHEMA = "hotstick.policy/1"
 OPSET = 17
 PARITY_TOL_RAD_S = 1e-4
-"""Largest |onnx - torch| allowed. Both are float32 and sum in different orders: the session-12 liveline
-actor (two layers of 256) differed by up to 1.14e-5 rad/s on its recorded observations (p99 3e-6),
-past the 1e-5 used before. 1e-4 rad/s moves a joint 1 urad in a 10 ms cycle; a graph that lost its
-normalization or clipping is off by far more."""
+"""Largest |onnx - torch| allowed. Both are float32 and sum in different orders: a liveline actor of
+two layers of 256 differs by up to about 1e-5 rad/s on its recorded observations. 1e-4 rad/s moves a
+joint 1 urad in a 10 ms cycle; a graph that lost its normalization or clipping is off by far more."""
 
 
 class ExportError(RuntimeError):
@@ -59,9 +58,9 @@ def weights_sha256(model: onnx.ModelProto) -> str:
 
 def record_observations(family: str, mode: str, n: int, seed: int, policy=None) -> np.ndarray:
     """Observations from the task (a random policy, or `policy`, driving), (n, obs_size) float32."""
-    from learn.config import TrainConfig
-    from learn.train import episode_source_for
-    from sim.task import make_env
+    from hotstick.learn.config import TrainConfig
+    from hotstick.learn.tasks import episode_source_for
+    from hotstick.sim.task import make_env
 
     env = make_env(episode_source_for(TrainConfig(family=family, mode=mode)), seed=seed)
     rng = np.random.default_rng(seed)
@@ -69,7 +68,7 @@ def record_observations(family: str, mode: str, n: int, seed: int, policy=None) 
     ts = env.reset()
     for i in range(n):
         out[i] = ts.observation["observation"]
-        a = rng.uniform(-1, 1, 6) if policy is None or rng.random() < 0.3 else policy(out[i])
+        a = rng.uniform(-1, 1, N_JOINTS) if policy is None or rng.random() < 0.3 else policy(out[i])
         ts = env.step(a)
         if ts.last():
             ts = env.reset()
@@ -149,8 +148,8 @@ def export_policy(
 
 def policy_metadata(config: dict, algo: str, family: str, seed: int, counters: dict) -> dict[str, str]:
     """The `hotstick.*` metadata of a policy artifact (DESIGN.md's list)."""
-    from learn.train import code_version
-    from sim.task import TaskConfig
+    from hotstick.learn.run_files import code_version
+    from hotstick.sim.task import TaskConfig
 
     def floats(a) -> list[float]:
         return [float(x) for x in a]
@@ -158,7 +157,7 @@ def policy_metadata(config: dict, algo: str, family: str, seed: int, counters: d
     return {
         "hotstick.schema": POLICY_SCHEMA,
         "hotstick.observation_layout": json.dumps(LAYOUT.to_dict()),
-        "hotstick.action": json.dumps({"units": "rad/s", "size": 6, "clipped_to_rad_s": floats(DQ_MAX_RAD_S)}),
+        "hotstick.action": json.dumps({"units": "rad/s", "size": N_JOINTS, "clipped_to_rad_s": floats(DQ_MAX_RAD_S)}),
         "hotstick.policy_rate_hz": f"{1.0 / TaskConfig().control_timestep_s:g}",
         "hotstick.robot_id": ROBOT_ID,
         "hotstick.joint_limits": json.dumps(
@@ -178,7 +177,7 @@ def export_checkpoint(
 ) -> ExportReport:
     """Load a training checkpoint, record parity observations from its family, export. `actor`
     ("online" or "target") overrides the run's recorded deployed actor; the metadata says which."""
-    from learn.train import load_agent
+    from hotstick.learn.agents import load_agent
 
     agent, cfg, ck = load_agent(checkpoint, actor=actor)
     policy = agent.policy.eval()

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from core.observation import SLICES
+from hotstick.core.observation import SLICES
 
 _TIP, _TO_TARGET = SLICES["tip_xyz_m"], SLICES["tip_to_target_m"]
 

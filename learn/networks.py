@@ -9,8 +9,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from core.observation import SLICES
-from core.robot import DQ_MAX_RAD_S
+from hotstick.core.observation import SLICES
+from hotstick.core.robot import DQ_MAX_RAD_S, N_JOINTS
 
 CLIP_STD = 5.0
 SLOWED_FROM_CAPSULE = 2
@@ -63,7 +63,7 @@ class Actor(nn.Module):
         self,
         obs_size: int,
         hidden: tuple[int, ...],
-        n_joints: int = 6,
+        n_joints: int = N_JOINTS,
         speed_fraction: float = 1.0,
         approach_slowdown_m: float = 0.0,
         approach_floor: float = 0.2,
@@ -125,7 +125,9 @@ class Actor(nn.Module):
 class Critic(nn.Module):
     """Q(s, a) for normalized actions; shares the actor's observation statistics (copied in)."""
 
-    def __init__(self, obs_size: int, hidden: tuple[int, ...], n_joints: int = 6, layer_norm: bool = False) -> None:
+    def __init__(
+        self, obs_size: int, hidden: tuple[int, ...], n_joints: int = N_JOINTS, layer_norm: bool = False
+    ) -> None:
         super().__init__()
         self.norm = ObservationNormalizer(obs_size)
         self.net = mlp([obs_size + n_joints, *hidden, 1], layer_norm=layer_norm)

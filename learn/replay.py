@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from learn.sumtree import SumTree
+from hotstick.learn.sumtree import SumTree
 
 FIELDS = ("obs", "action", "reward", "next_obs", "done", "steps")
 

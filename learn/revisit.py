@@ -18,8 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from core.scenario import Episode, Scenario, parse_scenario
-from sim.episodes import EpisodeSource
+from hotstick.core.scenario import Episode, Scenario, parse_scenario
+from hotstick.sim.episodes import EpisodeSource
 
 
 @dataclasses.dataclass(eq=False)  # compared by identity: the pool removes the very entry revisited

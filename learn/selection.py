@@ -20,7 +20,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from core.io import atomic_write_bytes, atomic_write_text
+from hotstick.core.io import atomic_write_bytes, atomic_write_text
 
 SNAPSHOTS = "snapshots"
 _NAME = re.compile(r"step-(\d{7,})\.pt")

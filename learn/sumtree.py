@@ -36,7 +36,7 @@ _KERNEL_SOURCE = Path(__file__).with_name("sumtree_kernel.c")
 
 @lru_cache(maxsize=1)
 def _kernel() -> ctypes.CDLL | None:
-    from core.compiled import shared_library
+    from hotstick.core.compiled import shared_library
 
     text = _KERNEL_SOURCE.read_text()
     key = hashlib.sha256(text.encode()).hexdigest()[:24]

@@ -18,12 +18,12 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from core.compiled import CompiledFunction
-from core.geometry import CasadiOps, closest_parameters
-from core.kinematics import Kinematics, SymbolicArm
-from core.observation import N_ARM, N_CAPS
-from core.robot import ARM_CAPSULES, N_JOINTS, SELF_PAIRS
-from core.scene import SceneGeometry
+from hotstick.core.compiled import CompiledFunction
+from hotstick.core.geometry import CasadiOps, closest_parameters
+from hotstick.core.kinematics import Kinematics, SymbolicArm
+from hotstick.core.observation import N_ARM, N_CAPS
+from hotstick.core.robot import ARM_CAPSULES, N_JOINTS, SELF_PAIRS
+from hotstick.core.scene import SceneGeometry
 
 NO_LIMIT = -1e9  # d_min of a row that constrains nothing (OSQP takes it as -inf in practice)
 

@@ -37,12 +37,12 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from core.compiled import CompiledFunction
-from core.kinematics import Kinematics
-from core.robot import DDDQ_MAX_RAD_S3, DDQ_MAX_RAD_S2, DQ_MAX_RAD_S, N_JOINTS, Q_MAX_RAD, Q_MIN_RAD
-from core.scene import SceneGeometry
-from safety.constraints import NO_LIMIT, ClearanceRows, rows_sx
-from safety.monitor import monitor_rows
+from hotstick.core.compiled import CompiledFunction
+from hotstick.core.kinematics import Kinematics
+from hotstick.core.robot import DDDQ_MAX_RAD_S3, DDQ_MAX_RAD_S2, DQ_MAX_RAD_S, N_JOINTS, Q_MAX_RAD, Q_MIN_RAD
+from hotstick.core.scene import SceneGeometry
+from hotstick.safety.constraints import NO_LIMIT, ClearanceRows, rows_sx
+from hotstick.safety.monitor import monitor_rows
 
 _INF = osqp.constant("OSQP_INFTY")  # OSQP reads bounds at or beyond this as absent
 _SOLVED = osqp.constant("OSQP_SOLVED")
@@ -463,6 +463,21 @@ class SafetyFilter:
         d, jac = self.rows.evaluate(q)
         return d[self._act] - self.rows.d_min[self._act], jac[self._act], self._names
 
+    def cycle_terms(
+        self, q: np.ndarray, v_prev: np.ndarray, v_nominal: np.ndarray, dq: np.ndarray, ddq: np.ndarray
+    ) -> list[np.ndarray]:
+        """One evaluation of the cycle's compiled graph without the solve, as `filter` makes it:
+        slacks, excess, rows, right-hand sides (and the retry's), the box in u, the cost, the joint
+        velocity box (lo, hi, rad/s), the flags and the aim (for benches and analysis tools)."""
+        return self._cycle.call_free((0, 1, 2, 3, 4), q, v_prev, v_nominal, dq, ddq)
+
+    def joint_bounds(
+        self, q: np.ndarray, v_prev: np.ndarray, v_nominal: np.ndarray, dq: np.ndarray, ddq: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The joint velocity box (lo, hi) the command must lie in this cycle, rad/s."""
+        terms = self.cycle_terms(q, v_prev, v_nominal, dq, ddq)
+        return terms[8], terms[9]
+
     def reset(self) -> None:
         """Forget the warm start and the row slots (a new episode, or a re-arm): each run starts from
         the same solver state, so its result does not depend on what ran before."""
@@ -489,8 +504,8 @@ class SafetyFilter:
         t0 = time.perf_counter()
         dq = v_prev if dq is None else dq
         ddq = self._zero if ddq is None else ddq
-        slack_all, excess, rows, rhs, rhs_braking, box_l, box_u, qvec, lo, hi, flags, aim = self._cycle.call_free(
-            (0, 1, 2, 3, 4), q, v_prev, v_nominal, dq, ddq
+        slack_all, excess, rows, rhs, rhs_braking, box_l, box_u, qvec, lo, hi, flags, aim = self.cycle_terms(
+            q, v_prev, v_nominal, dq, ddq
         )
         if not math.isfinite(float(flags[2])):
             if not math.isfinite(float(np.sum(q) + np.sum(v_prev) + np.sum(dq) + np.sum(ddq))):

@@ -23,12 +23,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.kinematics import Kinematics
-from core.robot import N_JOINTS
-from core.scene import SceneGeometry
-from core.smoothing import JerkLimitedSmoother, Setpoint, SmoothStatus
-from safety.filter import FilterResult, FilterStatus, SafetyConfig, SafetyFilter
-from safety.monitor import Monitor, MonitorResult
+from hotstick.core.kinematics import Kinematics
+from hotstick.core.robot import N_JOINTS
+from hotstick.core.scene import SceneGeometry
+from hotstick.core.smoothing import JerkLimitedSmoother, Setpoint, SmoothStatus
+from hotstick.safety.filter import FilterResult, FilterStatus, SafetyConfig, SafetyFilter
+from hotstick.safety.monitor import Monitor, MonitorResult
 
 
 @dataclass(frozen=True)
@@ -86,6 +86,12 @@ class SafetyLayer:
         self.backups = 0
         """Cycles in which the monitor refused the setpoint and the last verified stop was followed."""
         self._refused_in_row = 0
+
+    @property
+    def last_command_rad_s(self) -> np.ndarray:
+        """The command the filter's next cycle starts from (its `v_prev`): the last cycle's filtered
+        command, or the setpoint's velocity after a stop cycle, a brake or a re-arm."""
+        return self._v_cmd
 
     def rearm(self, q_measured: np.ndarray, dq_measured: np.ndarray | None = None) -> None:
         """Leave the stop: the smoother restarts from the measured state, so the first command equals it."""

@@ -26,9 +26,9 @@ import casadi as ca
 import numpy as np
 import ruckig
 
-from core.compiled import CompiledFunction
-from core.kinematics import Kinematics
-from core.robot import (
+from hotstick.core.compiled import CompiledFunction
+from hotstick.core.kinematics import Kinematics
+from hotstick.core.robot import (
     DDDQ_MAX_RAD_S3,
     DDQ_MAX_RAD_S2,
     DH_A_M,
@@ -39,9 +39,9 @@ from core.robot import (
     Q_MIN_RAD,
     Capsule,
 )
-from core.scene import SceneGeometry
-from core.smoothing import Setpoint
-from safety.constraints import ClearanceRows, rows_sx
+from hotstick.core.scene import SceneGeometry
+from hotstick.core.smoothing import Setpoint
+from hotstick.safety.constraints import ClearanceRows, rows_sx
 
 _TOL = 1e-6
 REFINE_DEPTH = 2

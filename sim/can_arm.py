@@ -27,8 +27,8 @@ import canopen
 import numpy as np
 from dm_control import mujoco
 
-from core import cia402
-from core.can_frames import (
+from hotstick.core import cia402
+from hotstick.core.can_frames import (
     COMMAND_BASE,
     CONTROLLER_NODE_ID,
     EDS_PATH,
@@ -45,9 +45,9 @@ from core.can_frames import (
     rad_to_counts,
     unpack_command,
 )
-from core.robot import DQ_MAX_RAD_S, DRIVE_POSITION_GAIN_PER_S, N_JOINTS, Q_MAX_RAD, Q_MIN_RAD
-from core.scenario import Scenario
-from sim.mjcf import build_mjcf
+from hotstick.core.robot import DQ_MAX_RAD_S, DRIVE_POSITION_GAIN_PER_S, N_JOINTS, Q_MAX_RAD, Q_MIN_RAD
+from hotstick.core.scenario import Scenario
+from hotstick.sim.mjcf import build_mjcf
 
 EMCY_FOLLOWING_ERROR = 0x8611
 EMCY_POSITION_LIMIT = 0x8612  # "software position limit" (manufacturer use of the 0x86xx range)
@@ -193,10 +193,10 @@ class SimulatedArm:
         self.physics.forward()
         self.cycle_s = cycle_s
         # Independent counts of what the physics did, for the report's invariants.
-        from core.kinematics import Kinematics
-        from core.observation import ObservationBuilder
-        from core.robot import RobotDescription
-        from core.scene import SceneGeometry
+        from hotstick.core.kinematics import Kinematics
+        from hotstick.core.observation import ObservationBuilder
+        from hotstick.core.robot import RobotDescription
+        from hotstick.core.scene import SceneGeometry
 
         self._scene = SceneGeometry.from_scenario(scenario)
         self._truth = ObservationBuilder(Kinematics(RobotDescription(tool=scenario.tool)), self._scene)

@@ -7,8 +7,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from core.scenario import Episode, Scenario, load_scenario, parse_scenario
-from sim.families import FAMILIES, EpisodeSampler, family_scene
+from hotstick.core.scenario import Episode, Scenario, ScenarioError, load_scenario, parse_scenario
+from hotstick.sim.families import FAMILIES, EpisodeSampler, family_scene
 
 MODES = ("single", "random", "episodes")
 
@@ -142,6 +142,17 @@ def default_scenario(name: str = "liveline") -> Scenario:
     aliases = {"liveline": "liveline-10kv", "paper": "paper-3posts"}
     path = SCENARIO_DIR / f"{aliases.get(name, name)}.json"
     return load_scenario(path)
+
+
+def scenario_from_arg(arg: str | Path) -> Scenario:
+    """A scenario named on a command line: a file path, a shipped scenario's name, or a family (its
+    default scenario). ScenarioError when it is none of them."""
+    p = Path(arg)
+    if p.suffix in (".json", ".yaml", ".yml") or p.exists():
+        return load_scenario(p)
+    if str(arg) in FAMILIES or (SCENARIO_DIR / f"{arg}.json").exists():
+        return default_scenario(str(arg))
+    raise ScenarioError(str(arg), "", str(arg), "no such file, shipped scenario or family")
 
 
 def shipped_scenarios() -> list[Path]:

@@ -18,14 +18,14 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from core.clearance import minimum_approach_distance_m
-from core.geometry import segment_pair_distances
-from core.ik import solve_point_ik
-from core.kinematics import Kinematics
-from core.observation import N_ARM, ObservationBuilder
-from core.robot import HOME_Q_RAD, SELF_PAIRS, RobotDescription, ToolSpec
-from core.scenario import SCHEMA_ID, Conductor, Episode, Obstacle, Scenario, region_of
-from core.scene import SceneGeometry
+from hotstick.core.clearance import minimum_approach_distance_m
+from hotstick.core.geometry import segment_pair_distances
+from hotstick.core.ik import solve_point_ik
+from hotstick.core.kinematics import Kinematics
+from hotstick.core.observation import N_ARM, ObservationBuilder
+from hotstick.core.robot import HOME_Q_RAD, N_JOINTS, SELF_PAIRS, RobotDescription, ToolSpec
+from hotstick.core.scenario import SCHEMA_ID, Conductor, Episode, Obstacle, Scenario, region_of
+from hotstick.core.scene import SceneGeometry
 
 SAFETY_MARGIN_M = 0.05
 """Margin kept beyond the MAD and the position uncertainty by witnesses (and the safety filter)."""
@@ -198,7 +198,7 @@ class EpisodeSampler:
 
     def config_ok(self, q: np.ndarray, target_conductor: int, *, at_goal: bool) -> bool:
         """Clearance and contact hold at q (the tool may touch its target conductor at the goal)."""
-        _, clear = self.obs.build(q, np.zeros(6), np.zeros(3), target_conductor)
+        _, clear = self.obs.build(q, np.zeros(N_JOINTS), np.zeros(3), target_conductor)
         if np.min(clear.conductor_margin_m) < self.required_margin_m:
             return False
         gaps = clear.obstacle_distance_m
@@ -214,7 +214,7 @@ class EpisodeSampler:
     def sample_start(self, rng: np.random.Generator, tries: int = 200) -> np.ndarray | None:
         """A start configuration near the folded home pose, free of contact and clearance."""
         for _ in range(tries):
-            q = HOME_Q_RAD + rng.uniform(-1, 1, 6) * np.array([0.35, 0.25, 0.3, 0.4, 0.4, 0.5])
+            q = HOME_Q_RAD + rng.uniform(-1, 1, N_JOINTS) * np.array([0.35, 0.25, 0.3, 0.4, 0.4, 0.5])
             if self.config_ok(q, -1, at_goal=False):
                 return q
         return None
@@ -237,7 +237,7 @@ class EpisodeSampler:
         az = np.arctan2(target[1], target[0])
         tip_idx = self.kin.n_points - 1
         for _ in range(6):
-            seed = HOME_Q_RAD + rng.uniform(-1, 1, 6) * np.array([0.2, 0.6, 0.6, 1.0, 0.5, 0.5])
+            seed = HOME_Q_RAD + rng.uniform(-1, 1, N_JOINTS) * np.array([0.2, 0.6, 0.6, 1.0, 0.5, 0.5])
             seed[0] = az + np.pi + rng.uniform(-0.2, 0.2)
             if approach is None:
                 res = solve_point_ik(self.kin, [tip_idx], target[None], seed)
@@ -303,7 +303,7 @@ class EpisodeSampler:
         rho = np.sqrt(r * r - dz * dz)
         target = np.array([rho * np.cos(az), rho * np.sin(az), z])
         seg, rad = self.scene.obstacle_segments_m, self.scene.obstacle_radii_m
-        from core.geometry import point_segment_distance
+        from hotstick.core.geometry import point_segment_distance
 
         if seg.shape[0] and np.min(point_segment_distance(target, seg) - rad) < env.target_obstacle_gap_m:
             return None

@@ -15,10 +15,11 @@ from typing import Any, ClassVar
 import gymnasium as gym
 import numpy as np
 
-from core.observation import LAYOUT
-from core.scenario import Scenario
-from sim.episodes import episode_source
-from sim.task import Outcome, TaskConfig, make_env
+from hotstick.core.observation import LAYOUT
+from hotstick.core.robot import N_JOINTS
+from hotstick.core.scenario import Scenario
+from hotstick.sim.episodes import episode_source
+from hotstick.sim.task import Outcome, TaskConfig, make_env
 
 ENV_ID = "hotstick/LiveLineReach-v0"
 
@@ -43,7 +44,7 @@ class LiveLineReachEnv(gym.Env):
         self.render_mode = render_mode
         self._render_size = render_size
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(LAYOUT.size,), dtype=np.float32)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(6,), dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(N_JOINTS,), dtype=np.float32)
         self.metadata = {**self.metadata, "render_fps": round(1.0 / self._config.control_timestep_s)}
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -85,7 +86,7 @@ class LiveLineReachEnv(gym.Env):
 def register_envs() -> None:
     """Register the environment id (also called by Gymnasium's plugin entry point)."""
     if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point="sim.gym_env:LiveLineReachEnv", max_episode_steps=None)
+        gym.register(id=ENV_ID, entry_point="hotstick.sim.gym_env:LiveLineReachEnv", max_episode_steps=None)
 
 
 register_envs()

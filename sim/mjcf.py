@@ -13,10 +13,10 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 
-from core import robot as ur
-from core.kinematics import link_transform_numeric
-from core.robot import RobotDescription
-from core.scenario import Scenario
+from hotstick.core import robot as ur
+from hotstick.core.kinematics import link_transform_numeric
+from hotstick.core.robot import RobotDescription
+from hotstick.core.scenario import Scenario
 
 PHYSICS_TIMESTEP_S = 0.002
 """500 Hz: the rate a UR controller runs its joint loops at, and the HIL cycle rate."""

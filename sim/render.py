@@ -14,7 +14,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from sim.task import LiveLineReach, Outcome
+from hotstick.sim.task import LiveLineReach, Outcome
 
 Policy = Callable[[np.ndarray], np.ndarray]
 PolicyFactory = Callable[[LiveLineReach], Policy]

@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from core.observation import SLICES
-from core.robot import DQ_MAX_RAD_S
-from core.scenario import Episode, Scenario
-from sim.families import EpisodeSampler
+from hotstick.core.observation import SLICES
+from hotstick.core.robot import DQ_MAX_RAD_S, N_JOINTS
+from hotstick.core.scenario import Episode, Scenario
+from hotstick.sim.families import EpisodeSampler
 
 
 class ScriptedReach:
@@ -30,7 +30,7 @@ class ScriptedReach:
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         if self.goal_q_rad is None:
-            return np.zeros(6)
+            return np.zeros(N_JOINTS)
         q = np.asarray(obs[SLICES["q_rad"]], dtype=float)
         dq = self.gain * (self.goal_q_rad - q)
         # Scale the whole vector (not per joint) so the joints arrive together, on a straight line.

@@ -22,14 +22,14 @@ from dm_control.rl import control
 from dm_control.suite import base
 from dm_env import specs
 
-from core.kinematics import Kinematics
-from core.observation import LAYOUT, N_ARM, Clearances, ObservationBuilder
-from core.robot import DDQ_MAX_RAD_S2, DQ_MAX_RAD_S, DRIVE_POSITION_GAIN_PER_S, N_JOINTS, RobotDescription
-from core.scenario import Episode, Scenario
-from core.scene import SceneGeometry
-from core.smoothing import JerkLimitedSmoother, SmoothStatus
-from sim.episodes import EpisodeSource
-from sim.mjcf import build_mjcf
+from hotstick.core.kinematics import Kinematics
+from hotstick.core.observation import LAYOUT, N_ARM, NO_HAZARD_M, Clearances, ObservationBuilder
+from hotstick.core.robot import DDQ_MAX_RAD_S2, DQ_MAX_RAD_S, DRIVE_POSITION_GAIN_PER_S, N_JOINTS, RobotDescription
+from hotstick.core.scenario import Episode, Scenario
+from hotstick.core.scene import SceneGeometry
+from hotstick.core.smoothing import JerkLimitedSmoother, SmoothStatus
+from hotstick.sim.episodes import EpisodeSource
+from hotstick.sim.mjcf import build_mjcf
 
 _NEG_DQ_MAX_RAD_S = -DQ_MAX_RAD_S
 
@@ -84,8 +84,7 @@ class RewardConfig:
     line_contact: float = 0.0
     """Per step in which the tool touches its target conductor without having reached the target.
     The contact is allowed (the tool is insulated and works on that conductor), but a tool pressed on
-    the line elsewhere holds the arm: behind the safety layer the lag becomes a tracking stop (16 of
-    the 20 stops of session 12's liveline policy in 200 HIL episodes)."""
+    the line elsewhere holds the arm: behind the safety layer the lag becomes a tracking stop."""
 
 
 @dataclass(frozen=True)
@@ -200,6 +199,22 @@ class LiveLineReach(base.Task):
     def scenario(self) -> Scenario | None:
         """The scenario of the current episode."""
         return self._scenario
+
+    @property
+    def kinematics(self) -> Kinematics:
+        """The arm's kinematics with the current scene's tool."""
+        return self._kin
+
+    @property
+    def target_conductor(self) -> int:
+        """Index of the episode's target conductor in the scene's conductors (-1: none)."""
+        return self._target_conductor
+
+    def true_clearances(self, q_rad: np.ndarray) -> Clearances:
+        """The clearances of configuration `q_rad` in the true scene (the conductors where this
+        episode's jitter put them), which outcomes are judged on."""
+        _, clear = self._true_builder.build(q_rad, np.zeros(N_JOINTS), self.episode.target_xyz, self._target_conductor)
+        return clear
 
     # -- dm_control Task interface -----------------------------------------------------------
     def action_spec(self, physics: mujoco.Physics) -> specs.BoundedArray:
@@ -331,8 +346,7 @@ class LiveLineReach(base.Task):
 
     def _evaluate(self, physics: mujoco.Physics) -> None:
         """Outcome and reward from the true scene after a control step."""
-        q = physics.data.qpos[:N_JOINTS]
-        _, clear = self._true_builder.build(q, np.zeros(N_JOINTS), self.episode.target_xyz, self._target_conductor)
+        clear = self.true_clearances(physics.data.qpos[:N_JOINTS])
         self.clearances = clear
         margin = clear.min_conductor_margin_m
         self.min_margin_m = min(self.min_margin_m, margin)
@@ -344,7 +358,7 @@ class LiveLineReach(base.Task):
         if margin < 0.0:
             outcome = Outcome.CLEARANCE
             self.hit = (self._robot.capsules[int(np.argmin(clear.conductor_margin_m))].name, "MAD")
-        elif self._contact_collision(physics):
+        elif self.forbidden_contact(physics):
             outcome = Outcome.COLLISION
         elif self.tip_distance_m <= self.config.success_tolerance_m or self._reached:
             outcome = Outcome.SUCCESS
@@ -370,7 +384,7 @@ class LiveLineReach(base.Task):
         self._reward = reward
         self.outcome = outcome
 
-    def _contact_collision(self, physics: mujoco.Physics) -> bool:
+    def forbidden_contact(self, physics: mujoco.Physics) -> bool:
         """Does the robot touch anything it must not? Records the first such pair of geoms in `hit`."""
         n = physics.data.ncon
         if n == 0:
@@ -412,7 +426,7 @@ class LiveLineReach(base.Task):
             observation=obs.astype(np.float32),
             outcome=np.array(int(self.outcome), np.int32),
             region=np.array(self.episode.region, np.int32),
-            min_conductor_margin_m=np.array(min(self.min_margin_m, 1e3)),
+            min_conductor_margin_m=np.array(min(self.min_margin_m, NO_HAZARD_M)),
             tip_distance_m=np.array(self.tip_distance_m),
         )
 
@@ -472,7 +486,7 @@ def _peek(source: EpisodeSource) -> tuple[Scenario, Episode | None]:
     scenario = getattr(source, "scenario", None)
     if scenario is None:
         # A family source: the task loads the first real scene on reset; any valid scene will do here.
-        from sim.episodes import default_scenario
+        from hotstick.sim.episodes import default_scenario
 
         scenario = default_scenario(getattr(source, "family", "liveline"))
     return scenario, None

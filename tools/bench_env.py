@@ -23,21 +23,21 @@ def _bare_env(scenario, control_timestep_s: float, time_limit_s: float):
     from dm_control.suite import base
     from dm_env import specs
 
-    from core.robot import DQ_MAX_RAD_S
-    from sim.mjcf import build_mjcf
+    from hotstick.core.robot import DQ_MAX_RAD_S, N_JOINTS
+    from hotstick.sim.mjcf import build_mjcf
 
     class Bare(base.Task):
         def action_spec(self, physics):
-            return specs.BoundedArray((6,), np.float64, -1.0, 1.0)
+            return specs.BoundedArray((N_JOINTS,), np.float64, -1.0, 1.0)
 
         def initialize_episode(self, physics):
-            physics.data.qpos[:6] = scenario.episodes[0].q0_rad
+            physics.data.qpos[:N_JOINTS] = scenario.episodes[0].q0_rad
 
         def before_step(self, action, physics):
             physics.data.ctrl[:] = np.clip(action, -1, 1) * DQ_MAX_RAD_S
 
         def get_observation(self, physics):
-            return collections.OrderedDict(q=physics.data.qpos[:6].copy())
+            return collections.OrderedDict(q=physics.data.qpos[:N_JOINTS].copy())
 
         def get_reward(self, physics):
             return 0.0
@@ -52,7 +52,7 @@ def _time_steps(env, n: int, rng: np.random.Generator) -> np.ndarray:
     for i in range(n):
         if ts.last():
             ts = env.reset()
-        a = rng.uniform(-0.2, 0.2, 6)
+        a = rng.uniform(-0.2, 0.2, env.action_spec().shape[0])
         t0 = time.perf_counter()
         ts = env.step(a)
         out[i] = time.perf_counter() - t0
@@ -60,8 +60,8 @@ def _time_steps(env, n: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def main(steps: int = 2000, repeats: int = 5, scenario_name: str = "liveline") -> int:
-    from sim.episodes import ListedEpisodes, default_scenario
-    from sim.task import TaskConfig, make_env
+    from hotstick.sim.episodes import ListedEpisodes, default_scenario
+    from hotstick.sim.task import TaskConfig, make_env
 
     scenario = default_scenario(scenario_name)
     cfg = TaskConfig()

@@ -40,11 +40,11 @@ def _numpy_forward(actor):
 def main(argv: list[str] | None = None) -> int:
     import torch
 
-    from core.observation import LAYOUT
-    from deploy.onnx_policy import OnnxPolicy
-    from learn.config import TrainConfig
-    from learn.export import export_policy, policy_metadata
-    from learn.networks import Actor
+    from hotstick.core.observation import LAYOUT
+    from hotstick.deploy.onnx_policy import OnnxPolicy
+    from hotstick.learn.config import TrainConfig
+    from hotstick.learn.export import export_policy, policy_metadata
+    from hotstick.learn.networks import Actor
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--calls", type=int, default=5000)

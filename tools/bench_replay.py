@@ -19,7 +19,7 @@ OBS, ACT = 84, 6
 
 
 def _ours(capacity: int):
-    from learn.replay import PrioritizedReplay
+    from hotstick.learn.replay import PrioritizedReplay
 
     buf = PrioritizedReplay(capacity, OBS, ACT, alpha=0.6, beta0=0.4)
     st = buf.storage

@@ -1,7 +1,7 @@
 """Per-cycle cost of the safety layer on cycles recorded from the task, against the policy alone.
 
 Recording: episodes of the liveline family with the layer in the loop at the physics rate, driven by
-two of verify-safety's nominal policies (`greedy`, straight at the nearest conductor, which keeps
+two of the verification's adversaries (`harness.adversaries`) (`greedy`, straight at the nearest conductor, which keeps
 barrier rows active, and `random`); every cycle's filter input and the layer's command sequence are
 kept. Replay, in the recorded order (so warm starts carry over as they do in the loop), each stage
 timed on the same cycles in one process:
@@ -45,11 +45,11 @@ def _stats(t: np.ndarray) -> str:
 
 def _record(episodes: int, seconds: float):
     """Per episode: the layer's scene and start, and each cycle's (q, v_nom, v_prev, dq, ddq)."""
-    from core.robot import N_JOINTS
-    from safety.filter import SafetyConfig
-    from sim.episodes import FamilyEpisodes
-    from sim.task import TaskConfig, make_env
-    from tools.verify_safety import LayerPerScene, _nominal, drive_to_setpoint
+    from hotstick.core.robot import N_JOINTS
+    from hotstick.harness.adversaries import LayerPerScene, drive_to_setpoint, nominal_policy
+    from hotstick.safety.filter import SafetyConfig
+    from hotstick.sim.episodes import FamilyEpisodes
+    from hotstick.sim.task import TaskConfig, make_env
 
     env = make_env(FamilyEpisodes("liveline"), TaskConfig(), seed=7)
     layers = LayerPerScene(SafetyConfig())
@@ -61,14 +61,16 @@ def _record(episodes: int, seconds: float):
         layer = layers(task)
         q0 = physics.data.qpos[:N_JOINTS].copy()
         layer.rearm(q0)
-        nominal = _nominal(("greedy", "random")[e % 2], rng, task, layer)
+        nominal = nominal_policy(("greedy", "random")[e % 2], rng, task, layer)
         substeps = round(task.config.control_timestep_s / physics.timestep())
         cycles, v_nom = [], np.zeros(N_JOINTS)
         for i in range(int(seconds / physics.timestep())):
             if i % substeps == 0:
                 v_nom = np.asarray(nominal(task.get_observation(physics)["observation"], i // substeps), float)
             s = layer.smoother.state
-            cycles.append((s.q_rad.copy(), v_nom.copy(), layer._v_cmd.copy(), s.dq_rad_s.copy(), s.ddq_rad_s2.copy()))
+            cycles.append(
+                (s.q_rad.copy(), v_nom.copy(), layer.last_command_rad_s.copy(), s.dq_rad_s.copy(), s.ddq_rad_s2.copy())
+            )
             r = layer.step(v_nom)
             drive_to_setpoint(physics, r.setpoint)
             if layer.braking:
@@ -78,7 +80,7 @@ def _record(episodes: int, seconds: float):
 
 
 def main(argv: list[str] | None = None) -> int:
-    from deploy.scheduling import realtime_priority
+    from hotstick.deploy.scheduling import realtime_priority
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=6)
@@ -101,11 +103,11 @@ def main(argv: list[str] | None = None) -> int:
 def _replay(runs, scheduling: str) -> None:
     import torch
 
-    from core.observation import LAYOUT
-    from deploy.onnx_policy import OnnxPolicy
-    from learn.export import export_policy, policy_metadata
-    from learn.networks import Actor
-    from safety.filter import FilterStatus
+    from hotstick.core.observation import LAYOUT
+    from hotstick.deploy.onnx_policy import OnnxPolicy
+    from hotstick.learn.export import export_policy, policy_metadata
+    from hotstick.learn.networks import Actor
+    from hotstick.safety.filter import FilterStatus
 
     n_cycles = sum(len(c) for _, _, c in runs)
     cons, filt, smooth, mon, lay, iters, fallbacks = [], [], [], [], [], [], 0
@@ -114,7 +116,7 @@ def _replay(runs, scheduling: str) -> None:
         f.reset()
         for q, v_nom, v_prev, dq, ddq in cycles:
             t0 = time.perf_counter()
-            f._cycle.call_free((0, 1, 2, 3, 4), q, v_prev, v_nom, dq, ddq)
+            f.cycle_terms(q, v_prev, v_nom, dq, ddq)
             t1 = time.perf_counter()
             r = f.filter(q, v_nom, v_prev, dq, ddq)
             t2 = time.perf_counter()

@@ -23,11 +23,13 @@ import numpy as np
 def main(argv: list[str] | None = None) -> int:
     import torch
 
-    from core.observation import LAYOUT
-    from learn.config import TrainConfig, with_family_defaults
-    from learn.replay import make_replay
-    from learn.train import make_agent, task_config_for, training_source_for
-    from sim.task import make_env
+    from hotstick.core.observation import LAYOUT
+    from hotstick.core.robot import N_JOINTS
+    from hotstick.learn.agents import make_agent
+    from hotstick.learn.config import TrainConfig, with_family_defaults
+    from hotstick.learn.replay import make_replay
+    from hotstick.learn.tasks import task_config_for, training_source_for
+    from hotstick.sim.task import make_env
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--family", choices=("paper", "liveline"), default="paper")
@@ -41,12 +43,14 @@ def main(argv: list[str] | None = None) -> int:
     rng = np.random.default_rng(0)
     env = make_env(training_source_for(cfg), task_config_for(cfg), seed=0)
     agent = make_agent(cfg)
-    replay = make_replay("prioritized", cfg.buffer_size, LAYOUT.size, 6, alpha=cfg.per_alpha, beta0=cfg.per_beta0)
+    replay = make_replay(
+        "prioritized", cfg.buffer_size, LAYOUT.size, N_JOINTS, alpha=cfg.per_alpha, beta0=cfg.per_beta0
+    )
     # A buffer of real observations (random actions), so normalization and priorities are not degenerate.
     ts = env.reset()
     seen = []
     for _ in range(args.fill):
-        obs, a = ts.observation["observation"], rng.uniform(-1, 1, 6)
+        obs, a = ts.observation["observation"], rng.uniform(-1, 1, N_JOINTS)
         ts = env.reset() if ts.last() else env.step(a)
         replay.add(obs, a, float(ts.reward or 0.0), ts.observation["observation"], 0.0, cfg.n_step)
         seen.append(obs)
@@ -60,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
         for i in range(n):
             obs = ts.observation["observation"]
             t0 = time.perf_counter()
-            a = agent.act(obs, rng, explore=True) if with_actor else rng.uniform(-0.2, 0.2, 6)
+            a = agent.act(obs, rng, explore=True) if with_actor else rng.uniform(-0.2, 0.2, N_JOINTS)
             ts = env.step(a)
             out[i] = time.perf_counter() - t0
             if ts.last():
@@ -68,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
         return out
 
     def adds(n: int) -> np.ndarray:
-        out, o, a = np.empty(n), np.zeros(LAYOUT.size, np.float32), np.zeros(6)
+        out, o, a = np.empty(n), np.zeros(LAYOUT.size, np.float32), np.zeros(N_JOINTS)
         for i in range(n):
             t0 = time.perf_counter()
             for _ in range(1 + cfg.her_k):

@@ -22,10 +22,11 @@ import numpy as np
 def main(argv: list[str] | None = None) -> int:
     import torch
 
-    from core.observation import LAYOUT
-    from learn.config import TrainConfig
-    from learn.replay import Batch
-    from learn.train import make_agent
+    from hotstick.core.observation import LAYOUT
+    from hotstick.core.robot import N_JOINTS
+    from hotstick.learn.agents import make_agent
+    from hotstick.learn.config import TrainConfig
+    from hotstick.learn.replay import Batch
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--threads", type=int, default=2, help="the thread count compared with 1")
@@ -39,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     n, b = LAYOUT.size, cfg.batch_size
     batch = Batch(
         obs=rng.normal(size=(b, n)).astype(np.float32),
-        action=rng.uniform(-0.5, 0.5, size=(b, 6)).astype(np.float32),
+        action=rng.uniform(-0.5, 0.5, size=(b, N_JOINTS)).astype(np.float32),
         reward=rng.normal(size=b).astype(np.float32),
         next_obs=rng.normal(size=(b, n)).astype(np.float32),
         done=np.zeros(b, np.float32),

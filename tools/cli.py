@@ -15,7 +15,8 @@ from typing import Annotated, ClassVar, Literal
 
 import tyro
 
-from core.scenario import ScenarioError
+from hotstick.core.observation import NO_HAZARD_M
+from hotstick.core.scenario import ScenarioError
 
 EXIT_BAD_INPUT = 2
 
@@ -33,7 +34,7 @@ class ScenariosValidate:
     """Scenario files (.json, .yaml)."""
 
     def run(self) -> int:
-        from core.scenario import load_scenario
+        from hotstick.core.scenario import load_scenario
 
         bad = 0
         for f in self.files:
@@ -68,8 +69,8 @@ class ScenariosGenerate:
     """Scenario name (default: FAMILY-sSEED)."""
 
     def run(self) -> int:
-        from core.scenario import save_scenario
-        from sim.families import generate
+        from hotstick.core.scenario import save_scenario
+        from hotstick.sim.families import generate
 
         if self.n < 1:
             return _err(f"--n {self.n}: at least one episode")
@@ -87,8 +88,8 @@ class ScenariosList:
     """List the scenario files shipped with hotstick."""
 
     def run(self) -> int:
-        from core.scenario import load_scenario
-        from sim.episodes import shipped_scenarios
+        from hotstick.core.scenario import load_scenario
+        from hotstick.sim.episodes import shipped_scenarios
 
         for p in shipped_scenarios():
             sc = load_scenario(p)
@@ -103,7 +104,7 @@ class ScenariosEnvelope:
     family: Literal["paper", "liveline"] = "liveline"
 
     def run(self) -> int:
-        from sim.families import envelope_dict
+        from hotstick.sim.families import envelope_dict
 
         print(json.dumps(envelope_dict(self.family), indent=1))
         return 0
@@ -144,17 +145,18 @@ class Render:
     def run(self) -> int:
         import numpy as np
 
-        from sim.episodes import FixedEpisode
-        from sim.render import render_episode
-        from sim.scripted import ScriptedReach
-        from sim.task import TaskConfig, make_env
+        from hotstick.core.robot import N_JOINTS
+        from hotstick.sim.episodes import FixedEpisode, scenario_from_arg
+        from hotstick.sim.render import render_episode
+        from hotstick.sim.scripted import ScriptedReach
+        from hotstick.sim.task import TaskConfig, make_env
 
-        scenario = _scenario_arg(self.scenario)
+        scenario = scenario_from_arg(self.scenario)
         env = make_env(FixedEpisode(scenario, self.episode), TaskConfig(), seed=self.seed)
 
         def factory(task):
             if self.policy == "hold":
-                return lambda obs: np.zeros(6)
+                return lambda obs: np.zeros(N_JOINTS)
             p = ScriptedReach(task.scenario, task.episode, seed=self.seed)
             if not p.has_goal:
                 print("note: no inverse-kinematics goal found for this episode; the arm holds still")
@@ -169,20 +171,7 @@ class Render:
 
 
 def _fmt_margin(m: float) -> str:
-    return "n/a (none energized)" if m >= 1e3 else f"{m:+.3f} m"
-
-
-def _scenario_arg(arg: str):
-    """A scenario from a path, a shipped scenario's name, or a family's default scenario."""
-    from core.scenario import load_scenario
-    from sim.episodes import SCENARIO_DIR, default_scenario
-
-    p = Path(arg)
-    if p.suffix in (".json", ".yaml", ".yml") or p.exists():
-        return load_scenario(p)
-    if arg in ("paper", "liveline") or (SCENARIO_DIR / f"{arg}.json").exists():
-        return default_scenario(arg)
-    raise ScenarioError(arg, "", arg, "no such file, shipped scenario or family")
+    return "n/a (none energized)" if m >= NO_HAZARD_M else f"{m:+.3f} m"
 
 
 @dataclass
@@ -209,7 +198,7 @@ class Eval:
     quiet: bool = False
 
     def run(self) -> int:
-        from tools.train_cmd import eval_main
+        from hotstick.tools.train_cmd import eval_main
 
         return eval_main(
             self.policy,
@@ -248,9 +237,9 @@ class Sweep:
     def run(self) -> int:
         import shlex
 
-        from learn.config import ALGOS, ConfigError
-        from tools.sweep import sweep
-        from tools.train_cmd import parse_train_options
+        from hotstick.harness.sweep import sweep
+        from hotstick.learn.config import ALGOS, ConfigError
+        from hotstick.tools.train_cmd import parse_train_options
 
         bad = [a for a in self.algos if a not in ALGOS]
         if bad:
@@ -291,8 +280,8 @@ class Export:
     or its Polyak-averaged target (the metadata's training config says which)."""
 
     def run(self) -> int:
-        from learn.checkpoint import CheckpointError
-        from learn.export import ExportError, export_checkpoint
+        from hotstick.learn.checkpoint import CheckpointError
+        from hotstick.learn.export import ExportError, export_checkpoint
 
         ck = self.checkpoint / "policy.pt" if self.checkpoint.is_dir() else self.checkpoint
         try:
@@ -331,15 +320,16 @@ class VerifySafety:
     """With --replay: also write the episode's trace per physics step as CSV."""
 
     def run(self) -> int:
-        from tools.verify_safety import main as verify
-        from tools.verify_safety import replay_main
+        from hotstick.tools.verify_cmd import replay_main, verify_main
 
         if self.replay is not None:
             return replay_main(self.replay, self.scenarios, self.seed, self.duration_s, self.policy, self.trace)
         if self.trace is not None:
             print("error: --trace goes with --replay CHUNK:EPISODE", file=sys.stderr)
             return 2
-        return verify(self.episodes, self.scenarios, self.seed, self.duration_s, self.policy, self.json, self.workers)
+        return verify_main(
+            self.episodes, self.scenarios, self.seed, self.duration_s, self.policy, self.json, self.workers
+        )
 
 
 @dataclass
@@ -357,14 +347,12 @@ class Hil:
     duration_s: float = 10.0
     """Per episode (an episode also ends at the target or at a completed stop)."""
     cycle_hz: float = 100.0
-    """Control cycle. 500 Hz would need ~124 % of a 1 Mbit/s bus with 19 protected frames a cycle;
-    250 Hz fits the bus (63 %) but missed 1.9-7.5 % of its deadlines in realtime on this 2-core machine,
-    100 Hz none (docs/hil.md)."""
+    """Control cycle rate, Hz (classic CAN at 1 Mbit/s carries up to 250 Hz; docs/hil.md)."""
     mode: Literal["lockstep", "realtime"] = "lockstep"
     """lockstep: each SYNC advances the physics one cycle (reproducible, as fast as the machine goes);
     realtime: the physics runs on the wall clock and the controller on a fixed-rate schedule."""
     faults: Path | None = None
-    """A fault plan (YAML) to inject; see tools/faults.py."""
+    """A fault plan (YAML) to inject; see harness/faults.py."""
     arm_process: Literal["auto", "on", "off"] = "auto"
     """Realtime: the simulated arm in its own process, on python-can's udp_multicast bus over loopback
     (one interpreter each, as on a real bus); off: both in this process on the virtual bus. auto: on
@@ -375,12 +363,13 @@ class Hil:
     under the normal scheduler and report.json says so (`scheduling`)."""
 
     def run(self) -> int:
-        from deploy.onnx_policy import PolicyLoadError
-        from tools.faults import FaultPlanError, load_plan
-        from tools.hil import hil
-        from tools.shipped import shipped_policy
+        from hotstick.deploy.onnx_policy import PolicyLoadError
+        from hotstick.deploy.shipped import shipped_policy
+        from hotstick.harness.faults import FaultPlanError, load_plan
+        from hotstick.harness.hil import hil
+        from hotstick.sim.episodes import scenario_from_arg
 
-        sc = _scenario_arg(self.scenario)
+        sc = scenario_from_arg(self.scenario)
         episodes = list(range(len(sc.episodes))) if self.all_episodes else list(self.episodes)
         bad = [k for k in episodes if not 0 <= k < len(sc.episodes)]
         if bad:
@@ -429,25 +418,24 @@ class HilFaults:
     cycle_hz: float = 100.0
     """Control cycle, as `hotstick hil`."""
     at_s: float = 0.3
-    """When each fault is injected: the shipped policy is then near its fastest on the default scene
-    (session 17's: 1.18 rad/s; it stops on a tracking brake at 0.45 s, so session 8's 0.6 s found the
-    arm already at rest)."""
+    """When each fault is injected, seconds into the episode (the shipped policy moves fast then)."""
     duration_s: float = 3.0
     """Simulated seconds per run at most."""
     kinds: tuple[str, ...] = ()
-    """Fault kinds to run (default: all of tools/faults.py's)."""
+    """Fault kinds to run (default: all of harness/faults.py's)."""
 
     def run(self) -> int:
-        from deploy.onnx_policy import PolicyLoadError
-        from tools.fault_catalogue import catalogue
-        from tools.faults import KINDS
-        from tools.shipped import shipped_policy
+        from hotstick.deploy.onnx_policy import PolicyLoadError
+        from hotstick.deploy.shipped import shipped_policy
+        from hotstick.harness.fault_catalogue import catalogue
+        from hotstick.harness.faults import KINDS
+        from hotstick.sim.episodes import scenario_from_arg
 
         kinds = self.kinds or KINDS
         unknown = [k for k in kinds if k not in KINDS]
         if unknown:
             return _err(f"unknown fault kind '{unknown[0]}': one of {', '.join(KINDS)}")
-        sc = _scenario_arg(self.scenario)
+        sc = scenario_from_arg(self.scenario)
         if not 0 <= self.episode < len(sc.episodes):
             return _err(f"episode {self.episode} does not exist: scenario '{sc.name}' lists {len(sc.episodes)}")
 
@@ -481,13 +469,54 @@ class Demo:
     duration_s: float = 10.0
     """Simulated seconds per episode at most."""
     cycle_hz: float = 100.0
-    """Control cycle rate (docs/hil.md: the rate that meets its deadlines in realtime on this machine)."""
+    """Control cycle rate, Hz."""
     seed: int = 0
+    """Seed of the rendering's task (the HIL run itself draws nothing)."""
 
     def run(self) -> int:
-        from tools.demo import run_demo
+        from rich.console import Console
+        from rich.table import Table
 
-        return run_demo(self)
+        from hotstick.deploy.shipped import shipped_policy
+        from hotstick.harness.demo import run_demo
+        from hotstick.sim.episodes import scenario_from_arg
+
+        console = Console()
+        scenario = scenario_from_arg(self.scenario)
+        policy = self.policy or shipped_policy("liveline")
+        n = min(self.episodes, len(scenario.episodes))
+        console.print(
+            f"[bold]hotstick demo[/bold]: scenario '{scenario.name}', {scenario.voltage_kv:g} kV, MAD "
+            f"{scenario.clearance_m:.2f} m; policy {policy.name}; {n} episode(s) through the HIL harness "
+            f"(6 CiA 402 drives on a virtual CAN bus, lockstep at {self.cycle_hz:g} Hz)"
+        )
+        with console.status("running the controller against the simulated drives ..."):
+            result = run_demo(scenario, policy, self.out, n, self.duration_s, 1.0 / self.cycle_hz, self.seed)
+        report = result.report
+        table = Table(title=f"{scenario.name}: {policy.name} over CAN")
+        for col in ("episode", "outcome", "cycles", "closest beyond MAD", "stops"):
+            table.add_column(col)
+        for r in report["per_episode"]:
+            margin = r["min_clearance_m"]
+            table.add_row(
+                str(r["episode"]),
+                "success" if r["success"] else r["final_state"],
+                str(r["cycles"]),
+                "-" if margin is None else f"{margin:+.3f} m",
+                "; ".join(s["cause"] for s in r["stops"]) or "none",
+            )
+        console.print(table)
+        cc = report["cycle_time_us"]
+        console.print(
+            f"success {report['success_rate']:.0%}; clearance violations {report['clearance_violations']}, "
+            f"collisions {report['collisions']}, limit violations {report['limit_violations']}; "
+            f"invariants {'held' if report['invariants_ok'] else '[red]BROKEN[/red]'}"
+        )
+        console.print(
+            f"cycle compute p50 {cc['p50']:.0f} us, p99 {cc['p99']:.0f} us; bus load {100 * report['bus_load']:.1f} %"
+        )
+        console.print(f"wrote {self.out / 'report.md'}, {result.video} and the plots beside them")
+        return 0 if report["invariants_ok"] else 1
 
 
 @dataclass
@@ -501,7 +530,7 @@ class BenchEnv:
     scenario: str = "liveline"
 
     def run(self) -> int:
-        from tools.bench_env import main as bench
+        from hotstick.tools.bench_env import main as bench
 
         return bench(self.steps, self.repeats, self.scenario)
 
@@ -519,7 +548,7 @@ class _BenchScript:
         for f in dataclasses.fields(self):
             value, flag = getattr(self, f.name), "--" + f.name.replace("_", "-")
             argv += ([flag] if value else []) if isinstance(value, bool) else [flag, str(value)]
-        return importlib.import_module(f"tools.{self.script}").main(argv)
+        return importlib.import_module(f"hotstick.tools.{self.script}").main(argv)
 
 
 @dataclass
@@ -616,7 +645,7 @@ def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else list(argv)
     if args and args[0] == "train":
         # train layers a config file under the command line: parsed by its own handler.
-        from tools.train_cmd import train_main
+        from hotstick.tools.train_cmd import train_main
 
         return train_main(args[1:])
     cmd = tyro.cli(

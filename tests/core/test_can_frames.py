@@ -3,7 +3,7 @@ import math
 from hypothesis import given
 from hypothesis import strategies as st
 
-from core.can_frames import (
+from hotstick.core.can_frames import (
     COUNTER_MODULO,
     E2EReceiver,
     FrameError,
@@ -21,7 +21,7 @@ from core.can_frames import (
 def test_crc8_sae_j1850_check_value():
     # The AUTOSAR CRC library's check value for "123456789" (no data id): 0x4B.
     crc = 0xFF
-    from core.can_frames import _TABLE
+    from hotstick.core.can_frames import _TABLE
 
     for b in b"123456789":
         crc = _TABLE[crc ^ b]

@@ -1,7 +1,7 @@
 import itertools
 
-from core import cia402
-from core.cia402 import State, next_state, state_of, statusword
+from hotstick.core import cia402
+from hotstick.core.cia402 import State, next_state, state_of, statusword
 
 ENABLE_SEQUENCE = [cia402.SHUTDOWN, cia402.SWITCH_ON, cia402.ENABLE_OPERATION]
 

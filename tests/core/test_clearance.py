@@ -1,6 +1,6 @@
 import pytest
 
-from core.clearance import MAD_TABLE, ClearanceError, minimum_approach_distance_m
+from hotstick.core.clearance import MAD_TABLE, ClearanceError, minimum_approach_distance_m
 
 
 def test_table_values_for_the_liveline_classes():

@@ -5,8 +5,8 @@ from pathlib import Path
 
 import canopen
 
-from core import cia402
-from core.can_frames import COMMAND_BASE, FEEDBACK_BASE, VELOCITY_BASE
+from hotstick.core import cia402
+from hotstick.core.can_frames import COMMAND_BASE, FEEDBACK_BASE, VELOCITY_BASE
 
 EDS = Path(__file__).resolve().parents[2] / "core" / "assets" / "hotstick_cia402_drive.eds"
 

@@ -3,7 +3,7 @@ import numpy as np
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from core.geometry import (
+from hotstick.core.geometry import (
     CasadiOps,
     box_enclosing_capsule,
     closest_parameters,

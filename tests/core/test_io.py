@@ -1,6 +1,6 @@
 import pytest
 
-from core.io import atomic_write_bytes, atomic_writer
+from hotstick.core.io import atomic_write_bytes, atomic_writer
 
 
 def test_a_streamed_write_replaces_the_file_whole(tmp_path):

@@ -2,10 +2,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from core.kinematics import Kinematics
-from core.robot import HOME_Q_RAD, Q_MAX_RAD, Q_MIN_RAD, RobotDescription, ToolSpec
-from sim.episodes import default_scenario
-from sim.mjcf import build_mjcf
+from hotstick.core.kinematics import Kinematics
+from hotstick.core.robot import HOME_Q_RAD, Q_MAX_RAD, Q_MIN_RAD, RobotDescription, ToolSpec
+from hotstick.sim.episodes import default_scenario
+from hotstick.sim.mjcf import build_mjcf
 
 
 @pytest.mark.parametrize("name", ["liveline", "paper"])

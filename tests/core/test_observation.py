@@ -1,12 +1,20 @@
 import numpy as np
 
-from core.compiled import CompiledFunction
-from core.geometry import segment_pair_distances
-from core.kinematics import Kinematics
-from core.observation import LAYOUT, N_ARM, RANGE_M, SLICES, ObservationBuilder, ObservationLayout, _build_function
-from core.robot import HOME_Q_RAD, RobotDescription
-from core.scene import SceneGeometry
-from sim.episodes import default_scenario
+from hotstick.core.compiled import CompiledFunction
+from hotstick.core.geometry import segment_pair_distances
+from hotstick.core.kinematics import Kinematics
+from hotstick.core.observation import (
+    LAYOUT,
+    N_ARM,
+    RANGE_M,
+    SLICES,
+    ObservationBuilder,
+    ObservationLayout,
+    _build_function,
+)
+from hotstick.core.robot import HOME_Q_RAD, RobotDescription
+from hotstick.core.scene import SceneGeometry
+from hotstick.sim.episodes import default_scenario
 
 
 def _reference(kin, scene, q, target_conductor):

@@ -4,8 +4,8 @@ import json
 import numpy as np
 import pytest
 
-from core.scenario import ScenarioError, load_scenario, parse_scenario, region_of, save_scenario
-from sim.episodes import shipped_scenarios
+from hotstick.core.scenario import ScenarioError, load_scenario, parse_scenario, region_of, save_scenario
+from hotstick.sim.episodes import shipped_scenarios
 
 GOOD = {
     "schema": "hotstick.scenario/1",
@@ -141,6 +141,6 @@ def test_shipped_scenarios_are_valid(path):
 def test_json_schema_is_shipped_and_is_a_valid_schema():
     import jsonschema
 
-    from core.scenario import json_schema
+    from hotstick.core.scenario import json_schema
 
     jsonschema.Draft202012Validator.check_schema(json_schema())

@@ -1,7 +1,7 @@
 import numpy as np
 
-from core.robot import DQ_MAX_RAD_S
-from core.smoothing import JerkLimitedSmoother, SmoothStatus
+from hotstick.core.robot import DQ_MAX_RAD_S
+from hotstick.core.smoothing import JerkLimitedSmoother, SmoothStatus
 
 
 def test_steps_toward_a_held_target_equal_stepping_each_cycle():

@@ -5,8 +5,16 @@ import time
 import can
 import numpy as np
 
-from core.can_frames import FEEDBACK_BASE, NODE_IDS, VELOCITY_BASE, pack_feedback, pack_velocity, protect, rad_to_counts
-from deploy.can_master import CanMaster
+from hotstick.core.can_frames import (
+    FEEDBACK_BASE,
+    NODE_IDS,
+    VELOCITY_BASE,
+    pack_feedback,
+    pack_velocity,
+    protect,
+    rad_to_counts,
+)
+from hotstick.deploy.can_master import CanMaster
 
 
 def _send(bus: can.BusABC, cob: int, payload: bytes, counter: int, corrupt: bool = False) -> None:

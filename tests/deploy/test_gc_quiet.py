@@ -1,6 +1,6 @@
 import gc
 
-from deploy.gc_quiet import frozen_heap
+from hotstick.deploy.gc_quiet import frozen_heap
 
 
 def test_the_start_up_heap_is_frozen_inside_and_released_after():

@@ -7,10 +7,10 @@ import onnx
 import pytest
 import torch
 
-from core.observation import LAYOUT, ObservationLayout
-from deploy.onnx_policy import OnnxPolicy, PolicyLoadError, PolicyStatus, file_sha256
-from learn.export import export_policy, policy_metadata
-from learn.networks import Actor
+from hotstick.core.observation import LAYOUT, ObservationLayout
+from hotstick.deploy.onnx_policy import OnnxPolicy, PolicyLoadError, PolicyStatus, file_sha256
+from hotstick.learn.export import export_policy, policy_metadata
+from hotstick.learn.networks import Actor
 
 
 @pytest.fixture(scope="module")

@@ -2,7 +2,7 @@ import os
 
 import pytest
 
-from deploy.scheduling import realtime_priority
+from hotstick.deploy.scheduling import realtime_priority
 
 
 def test_realtime_priority_is_obtained_or_explained_and_always_restored():

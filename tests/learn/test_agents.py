@@ -2,10 +2,11 @@ import numpy as np
 import pytest
 import torch
 
-from core.robot import DQ_MAX_RAD_S
-from learn.agents import DDPGAgent, DQNAgent, Polyak, soft_update
-from learn.networks import Actor, ObservationNormalizer
-from learn.replay import PrioritizedReplay
+from hotstick.core.robot import DQ_MAX_RAD_S
+from hotstick.learn.agents import DDPGAgent, Polyak, soft_update
+from hotstick.learn.networks import Actor, ObservationNormalizer
+from hotstick.learn.replay import PrioritizedReplay
+from tests.learn.plain_agents import plain_ddpg, plain_dqn
 
 
 def _buffer(n=500, obs=78, seed=0):
@@ -21,7 +22,7 @@ def _buffer(n=500, obs=78, seed=0):
 def test_ddpg_critic_learns_a_fixed_reward_and_priorities_follow():
     torch.manual_seed(0)
     # Low-dimensional observations: the critic must explain the reward by the action, not memorize states.
-    agent = DDPGAgent(4, (64, 64), 1e-3, 1e-3, 0.9, 0.01, 0.1)
+    agent = plain_ddpg(4, (64, 64), 1e-3, 1e-3, 0.9, 0.01, 0.1)
     buf, rng = _buffer(obs=4)
     obs = torch.as_tensor(buf.storage.data["obs"][:200])
     with torch.no_grad():
@@ -53,7 +54,9 @@ def test_actor_output_is_rad_per_second_within_limits():
 
 
 def test_a_speed_limited_policy_never_commands_past_its_fraction():
-    agent = DDPGAgent(10, (16,), 1e-3, 1e-3, 0.9, 0.01, noise_std=5.0, target_noise=5.0, speed_fraction=0.5)
+    agent = plain_ddpg(
+        10, (16,), 1e-3, 1e-3, 0.9, 0.01, exploration_noise=5.0, target_noise=5.0, max_speed_fraction=0.5
+    )
     with torch.no_grad():
         for p in agent.actor.parameters():
             p.mul_(100.0)  # saturate
@@ -67,10 +70,18 @@ def test_a_speed_limited_policy_never_commands_past_its_fraction():
 
 
 def test_the_approach_slowdown_holds_commands_and_exploration_to_its_ramp():
-    from core.observation import LAYOUT, SLICES
+    from hotstick.core.observation import LAYOUT, SLICES
 
-    agent = DDPGAgent(
-        LAYOUT.size, (16,), 1e-3, 1e-3, 0.9, 0.01, noise_std=5.0, speed_fraction=0.5, approach_slowdown_m=0.2
+    agent = plain_ddpg(
+        LAYOUT.size,
+        (16,),
+        1e-3,
+        1e-3,
+        0.9,
+        0.01,
+        exploration_noise=5.0,
+        max_speed_fraction=0.5,
+        approach_slowdown_m=0.2,
     )
     with torch.no_grad():
         for p in agent.actor.parameters():
@@ -90,7 +101,7 @@ def test_the_approach_slowdown_holds_commands_and_exploration_to_its_ramp():
 
 
 def test_the_clearance_slowdown_holds_the_cap_to_the_nearest_hazards_ramp():
-    from core.observation import LAYOUT, SLICES
+    from hotstick.core.observation import LAYOUT, SLICES
 
     actor = Actor(LAYOUT.size, (16,), speed_fraction=0.5, clearance_slowdown_m=0.2, clearance_floor=0.3)
     od, cm = SLICES["obstacle_distance_m"], SLICES["conductor_margin_m"]
@@ -160,7 +171,7 @@ def test_the_update_shares_normalized_batches_without_changing_the_td_target():
     # The update normalizes each batch once for the networks that share statistics (both critics and
     # the actor; both target critics). Its TD errors must be exactly those of the modules' own forward.
     torch.manual_seed(3)
-    agent = DDPGAgent(6, (32, 32), 1e-3, 1e-3, 0.9, 0.01, 0.1, twin_critics=True, policy_delay=1)
+    agent = plain_ddpg(6, (32, 32), 1e-3, 1e-3, 0.9, 0.01, 0.1, twin_critics=True, policy_delay=1)
     assert agent.critic.norm is agent.actor.norm is agent.critic2.norm
     assert agent.critic2_target.norm is agent.critic_target.norm
     buf, rng = _buffer(obs=6)
@@ -183,7 +194,7 @@ def test_the_update_shares_normalized_batches_without_changing_the_td_target():
 
 def test_dqn_acts_from_its_table_and_learns():
     torch.manual_seed(0)
-    agent = DQNAgent(4, (64,), 1e-3, 0.9, 0.01, 0.05)
+    agent = plain_dqn(4, (64,), 1e-3, 0.9, 0.01, 0.05)
     buf, rng = _buffer(obs=4)
     # Replace the stored actions with rows of the discrete table.
     k = rng.integers(agent.n_actions, size=len(buf))
@@ -212,12 +223,12 @@ def _critic_preferring_large_first_joint(agent: DDPGAgent, obs_size: int) -> Non
 
 
 def test_behaviour_cloning_follows_only_demonstrations_the_critic_rates_higher():
-    from learn.replay import UniformReplay
+    from hotstick.learn.replay import UniformReplay
 
     for demo_a0, kept in ((1.0, True), (-0.9, False)):  # tanh never reaches 1: that demo stays better
         torch.manual_seed(0)
         # critic_lr 0: the critic stays as built; only the actor's behaviour-cloning term is under test.
-        agent = DDPGAgent(4, (32, 32), 1e-2, 0.0, 0.9, 0.01, 0.1, bc_weight=50.0)
+        agent = plain_ddpg(4, (32, 32), 1e-2, 0.0, 0.9, 0.01, 0.1, demo_bc_weight=50.0)
         _critic_preferring_large_first_joint(agent, 4)
         buf, rng = _buffer(n=200, obs=4)
         demos = UniformReplay(200, 4, 6)
@@ -242,7 +253,7 @@ def _indifferent_critic(agent: DDPGAgent) -> None:
 
 
 def _replay_with_next(obs_of_next, n=256, seed=0):
-    from learn.replay import UniformReplay
+    from hotstick.learn.replay import UniformReplay
 
     rng = np.random.default_rng(seed)
     buf = UniformReplay(n, 4, 6)
@@ -256,7 +267,7 @@ def test_the_action_penalty_shrinks_commands_the_critic_is_indifferent_to():
     obs = torch.randn(200, 4, generator=torch.Generator().manual_seed(1))
     for weight in (0.0, 1.0):
         torch.manual_seed(0)
-        agent = DDPGAgent(4, (32, 32), 1e-2, 0.0, 0.9, 0.01, 0.1, twin_critics=True, action_l2=weight)
+        agent = plain_ddpg(4, (32, 32), 1e-2, 0.0, 0.9, 0.01, 0.1, twin_critics=True, action_l2=weight)
         _indifferent_critic(agent)
         with torch.no_grad():
             agent.actor.net[-2].bias.fill_(1.5)  # a saturating actor, as the paper policy's wrists
@@ -281,7 +292,7 @@ def test_the_smoothness_term_brings_the_commands_of_successive_states_together()
             return (agent.actor.normalized(obs) - agent.actor.normalized(-obs)).pow(2).mean().item()
 
     torch.manual_seed(0)
-    agent = DDPGAgent(4, (32, 32), 3e-3, 0.0, 0.9, 0.01, 0.1, action_smoothness=1.0)
+    agent = plain_ddpg(4, (32, 32), 3e-3, 0.0, 0.9, 0.01, 0.1, action_smoothness=1.0)
     _indifferent_critic(agent)
     with torch.no_grad():
         agent.actor.net[0].weight.mul_(5.0)  # commands that change sharply from state to state
@@ -295,9 +306,9 @@ def test_the_smoothness_term_brings_the_commands_of_successive_states_together()
 
 def test_critic_layer_norm_normalizes_the_critics_hidden_layers_and_leaves_the_actor_alone():
     torch.manual_seed(0)
-    plain = DDPGAgent(4, (32, 32), 1e-3, 1e-3, 0.9, 0.01, 0.1, twin_critics=True)
+    plain = plain_ddpg(4, (32, 32), 1e-3, 1e-3, 0.9, 0.01, 0.1, twin_critics=True)
     torch.manual_seed(0)
-    agent = DDPGAgent(4, (32, 32), 1e-3, 1e-3, 0.9, 0.01, 0.1, twin_critics=True, critic_layer_norm=True)
+    agent = plain_ddpg(4, (32, 32), 1e-3, 1e-3, 0.9, 0.01, 0.1, twin_critics=True, critic_layer_norm=True)
     for critic in (agent.critic, agent.critic2, agent.critic_target, agent.critic2_target):
         assert sum(isinstance(m, torch.nn.LayerNorm) for m in critic.net) == 2
     assert not any(isinstance(m, torch.nn.LayerNorm) for m in agent.actor.modules())
@@ -316,7 +327,7 @@ def test_critic_layer_norm_normalizes_the_critics_hidden_layers_and_leaves_the_a
 
 def test_the_deployed_actor_is_the_target_when_asked_and_exploration_stays_online():
     torch.manual_seed(0)
-    agent = DDPGAgent(4, (32, 32), 1e-3, 1e-3, 0.9, 0.01, noise_std=0.0, deployed_actor="target")
+    agent = plain_ddpg(4, (32, 32), 1e-3, 1e-3, 0.9, 0.01, exploration_noise=0.0, deployed_actor="target")
     buf, rng = _buffer(obs=4)
     for _ in range(50):
         agent.update(buf.sample(32, rng))
@@ -332,4 +343,4 @@ def test_the_deployed_actor_is_the_target_when_asked_and_exploration_stays_onlin
     assert agent.policy is agent.actor
     np.testing.assert_allclose(agent.act(obs, rng, explore=False), online, atol=1e-6)
     with pytest.raises(ValueError, match="deployed_actor"):
-        DDPGAgent(4, (32,), 1e-3, 1e-3, 0.9, 0.01, 0.1, deployed_actor="average")
+        plain_ddpg(4, (32,), 1e-3, 1e-3, 0.9, 0.01, 0.1, deployed_actor="average")

@@ -1,6 +1,6 @@
 import numpy as np
 
-from learn.curves import episodes_to_converge, moving_average
+from hotstick.learn.curves import episodes_to_converge, moving_average
 
 
 def test_moving_average_is_trailing():
@@ -19,7 +19,7 @@ def test_converged_only_when_it_stays_above():
 
 
 def test_demonstration_episodes_are_not_the_learners(tmp_path):
-    from learn.curves import read_progress
+    from hotstick.learn.curves import read_progress
 
     rows = ["episode,step,return,outcome,region,length,wall_s,demo"]
     rows += [f"{k},{10 * k},1.0,success,1,10,0.1,1" for k in range(1, 4)]  # three scripted successes
@@ -41,7 +41,7 @@ def _progress(path, lengths, outcome):
 
 
 def test_curves_against_steps_compare_runs_at_the_same_experience(tmp_path):
-    from learn.curves import mean_curve
+    from hotstick.learn.curves import mean_curve
 
     # Two runs that both succeed from step 1000 on, one in 10-step episodes and one in 50-step ones.
     short = _progress(tmp_path / "short", [10] * 300, lambda k: "success" if k > 100 else "collision")

@@ -1,8 +1,8 @@
 import numpy as np
 
-from learn.evaluate import EpisodeRecord, markdown_table, run_episodes, summarize
-from sim.episodes import FamilyEpisodes, FixedEpisode, default_scenario
-from sim.task import NO_RANDOMIZATION, Outcome, TaskConfig
+from hotstick.learn.evaluate import EpisodeRecord, markdown_table, run_episodes, summarize
+from hotstick.sim.episodes import FamilyEpisodes, FixedEpisode, default_scenario
+from hotstick.sim.task import NO_RANDOMIZATION, Outcome, TaskConfig
 
 
 def test_collisions_are_reported_by_contact_and_by_step():

@@ -6,10 +6,10 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from core.observation import LAYOUT
-from core.robot import DQ_MAX_RAD_S
-from learn.export import ExportError, export_policy, policy_metadata, record_observations, weights_sha256
-from learn.networks import Actor, QNetwork, discrete_actions
+from hotstick.core.observation import LAYOUT
+from hotstick.core.robot import DQ_MAX_RAD_S
+from hotstick.learn.export import ExportError, export_policy, policy_metadata, record_observations, weights_sha256
+from hotstick.learn.networks import Actor, QNetwork, discrete_actions
 
 
 @pytest.fixture(scope="module")
@@ -75,9 +75,9 @@ def test_refused_export_writes_nothing(tmp_path, recorded):
 def test_cli_export_from_a_run(tmp_path):
     import dataclasses
 
-    from learn.config import TrainConfig
-    from learn.train import train
-    from tools.cli import main
+    from hotstick.learn.config import TrainConfig
+    from hotstick.learn.train import train
+    from hotstick.tools.cli import main
 
     cfg = TrainConfig(
         family="paper",
@@ -95,8 +95,8 @@ def test_cli_export_from_a_run(tmp_path):
         == 0
     )
     # The artifact is the actor the run deploys: here the Polyak-averaged target, not the online actor.
-    from deploy.onnx_policy import OnnxPolicy
-    from learn.train import load_agent
+    from hotstick.deploy.onnx_policy import OnnxPolicy
+    from hotstick.learn.agents import load_agent
 
     agent, _, _ = load_agent(out / "policy.pt")
     obs = record_observations("paper", "random", 20, 0, lambda o: np.zeros(6))
@@ -125,7 +125,7 @@ def test_cli_export_from_a_run(tmp_path):
 
 
 def test_the_speed_caps_inside_the_actor_reach_the_onnx_graph(tmp_path):
-    from core.observation import SLICES
+    from hotstick.core.observation import SLICES
 
     torch.manual_seed(1)
     actor = Actor(LAYOUT.size, (32,), speed_fraction=0.5, approach_slowdown_m=0.2, clearance_slowdown_m=0.2)

@@ -5,12 +5,12 @@ import dataclasses
 
 import numpy as np
 
-from core.observation import SLICES
-from core.scenario import Episode
-from learn.hindsight import EpisodeTrace, relabel, retarget, with_target
-from sim.episodes import FixedEpisode, default_scenario
-from sim.scripted import ScriptedReach
-from sim.task import NO_RANDOMIZATION, Outcome, TaskConfig, make_env
+from hotstick.core.observation import SLICES
+from hotstick.core.scenario import Episode
+from hotstick.learn.hindsight import EpisodeTrace, relabel, retarget, with_target
+from hotstick.sim.episodes import FixedEpisode, default_scenario
+from hotstick.sim.scripted import ScriptedReach
+from hotstick.sim.task import NO_RANDOMIZATION, Outcome, TaskConfig, make_env
 
 CONFIG = TaskConfig(sim2real=NO_RANDOMIZATION)  # the same actions give the same motion
 TIP, TO_TARGET = SLICES["tip_xyz_m"], SLICES["tip_to_target_m"]

@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 import torch
 
-from core.observation import SLICES
-from learn.agents import DDPGAgent, DQNAgent
-from learn.hindsight import EpisodeTrace, relabel, retarget
-from learn.nstep import NStepWindow
-from learn.replay import PrioritizedReplay, UniformReplay
+from hotstick.core.observation import SLICES
+from hotstick.learn.hindsight import EpisodeTrace, relabel, retarget
+from hotstick.learn.nstep import NStepWindow
+from hotstick.learn.replay import PrioritizedReplay, UniformReplay
+from tests.learn.plain_agents import plain_ddpg, plain_dqn
 
 GAMMA = 0.9
 TIP, TO_TARGET = SLICES["tip_xyz_m"], SLICES["tip_to_target_m"]
@@ -80,7 +80,7 @@ def _batch_of(steps_value, done_value, obs=6, n=32, seed=0):
 @pytest.mark.parametrize("m", [1, 3])
 def test_the_ddpg_target_bootstraps_with_gamma_to_the_transitions_steps(m):
     torch.manual_seed(0)
-    agent = DDPGAgent(6, (16,), 1e-3, 1e-3, GAMMA, 0.01, 0.1)  # one critic, no target noise
+    agent = plain_ddpg(6, (16,), 1e-3, 1e-3, GAMMA, 0.01, 0.1)  # one critic, no target noise
     b = _batch_of(m, 0.0)
     with torch.no_grad():
         nxt = torch.as_tensor(b.next_obs)
@@ -92,7 +92,7 @@ def test_the_ddpg_target_bootstraps_with_gamma_to_the_transitions_steps(m):
 
 def test_the_dqn_target_bootstraps_with_gamma_to_the_transitions_steps():
     torch.manual_seed(0)
-    agent = DQNAgent(6, (16,), 1e-3, GAMMA, 0.01, 0.0)
+    agent = plain_dqn(6, (16,), 1e-3, GAMMA, 0.01, 0.0)
     b = _batch_of(2, 0.0)
     acts = agent.q.actions[np.random.default_rng(1).integers(agent.n_actions, size=len(b.reward))].numpy()
     b = type(b)(**{**b.__dict__, "action": acts})

@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from learn.replay import PrioritizedReplay, UniformReplay
-from learn.sumtree import SumTree
+from hotstick.learn.replay import PrioritizedReplay, UniformReplay
+from hotstick.learn.sumtree import SumTree
 
 
 @pytest.fixture(params=[True, False], ids=["C-kernel", "numpy"])

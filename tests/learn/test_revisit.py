@@ -3,11 +3,11 @@ import json
 import numpy as np
 import pytest
 
-from learn.checkpoint import load_checkpoint
-from learn.config import ConfigError, TrainConfig, validate
-from learn.revisit import FailureRevisits
-from learn.train import train
-from sim.episodes import FamilyEpisodes
+from hotstick.learn.checkpoint import load_checkpoint
+from hotstick.learn.config import ConfigError, TrainConfig, validate
+from hotstick.learn.revisit import FailureRevisits
+from hotstick.learn.train import train
+from hotstick.sim.episodes import FamilyEpisodes
 from tests.learn.test_train import _cfg
 
 

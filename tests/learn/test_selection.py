@@ -4,9 +4,9 @@ from pathlib import Path
 
 import pytest
 
-from learn.checkpoint import load_checkpoint
-from learn.selection import candidates, select_policy, snapshot_path, snapshots
-from learn.train import train
+from hotstick.learn.checkpoint import load_checkpoint
+from hotstick.learn.selection import candidates, select_policy, snapshot_path, snapshots
+from hotstick.learn.train import train
 from tests.learn.test_train import _cfg
 
 

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from learn.checkpoint import CheckpointError, load_checkpoint
-from learn.config import (
+from hotstick.learn.agents import load_agent, make_agent
+from hotstick.learn.checkpoint import CheckpointError, load_checkpoint
+from hotstick.learn.config import (
     BEFORE_THE_OPTION,
     ConfigError,
     TrainConfig,
@@ -18,9 +19,10 @@ from learn.config import (
     load_config_file,
     to_jsonable,
 )
-from learn.train import evaluation_task_for, load_agent, make_agent, task_config_for, train
-from sim.task import RewardConfig, SimToReal
-from tools.cli import main
+from hotstick.learn.tasks import evaluation_task_for, task_config_for
+from hotstick.learn.train import train
+from hotstick.sim.task import RewardConfig, SimToReal
+from hotstick.tools.cli import main
 
 
 def _cfg(tmp_path: Path, **kw) -> TrainConfig:
@@ -126,7 +128,7 @@ def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
     import sys
     import time
 
-    from tools.train_cmd import recorded_config
+    from hotstick.tools.train_cmd import recorded_config
 
     out = tmp_path / "killed"
     train_args = [
@@ -155,7 +157,7 @@ def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
         "--demo-bc-weight",  # the demonstrations kept apart for the BC term are checkpointed too
         "0.4",
     ]
-    args = [sys.executable, "-m", "tools.cli", *train_args, "--out", str(out)]
+    args = [sys.executable, "-m", "hotstick.tools.cli", *train_args, "--out", str(out)]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 240
     while time.time() < deadline and not (out / "checkpoint.pt").exists():
@@ -274,7 +276,7 @@ def test_a_recorded_config_keeps_what_it_trained_with_before_an_option_existed()
     assert averaged.policy is averaged.actor_target  # the default reaches the agent evaluation and export use
     paper = apply_preset(TrainConfig(preset="paper"))
     assert (paper.deployed_actor, paper.n_step, paper.clearance_slowdown_m) == ("online", 1, 0.0)  # the paper's DDPG
-    assert task_config_for(cfg).reward == RewardConfig()  # a resumed pre-session-12 run keeps its reward
+    assert task_config_for(cfg).reward == RewardConfig()  # a run recorded before the reward options keeps it
     assert from_jsonable(to_jsonable(TrainConfig())) == TrainConfig()  # a config that names them keeps them
 
 
@@ -354,15 +356,17 @@ def test_eval_command_writes_the_paper_keys(tmp_path, capsys):
 
 
 def test_a_policy_is_evaluated_on_the_command_path_it_was_trained_on():
-    from learn.config import to_jsonable
-    from tools.train_cmd import _task_of
+    from hotstick.learn.config import to_jsonable
+    from hotstick.learn.policies import task_for_training_config
 
-    assert _task_of(None).sim2real.action_delay_steps == 1  # an artifact that does not say: the default task
+    assert (
+        task_for_training_config(None).sim2real.action_delay_steps == 1
+    )  # an artifact that does not say: the default task
     old = to_jsonable(TrainConfig())
     del old["action_delay_steps"]  # a config from before the option
-    assert _task_of(old).sim2real.action_delay_steps == 1
+    assert task_for_training_config(old).sim2real.action_delay_steps == 1
     newer = {**to_jsonable(TrainConfig(action_delay_steps=0, jerk_limited=False)), "an_option_from_later": 3}
-    task = _task_of(newer)
+    task = task_for_training_config(newer)
     assert task.sim2real.action_delay_steps == 0 and not task.jerk_limited
 
 
@@ -371,9 +375,9 @@ def test_a_checkpoint_of_an_older_layout_is_evaluated_on_its_fields_and_not_trai
     # by keeping the first 84 inputs of every observation-sized tensor.
     import json
 
-    from core.observation import LAYOUT, ObservationLayout
-    from learn.train import load_agent
-    from tools.train_cmd import load_policy
+    from hotstick.core.observation import LAYOUT, ObservationLayout
+    from hotstick.learn.agents import load_agent
+    from hotstick.learn.policies import load_policy
 
     out = train(_cfg(tmp_path, total_steps=250))
     payload = torch.load(out / "policy.pt", weights_only=True)

@@ -4,11 +4,11 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from core.kinematics import Kinematics
-from core.robot import HOME_Q_RAD, N_JOINTS, RobotDescription, ToolSpec
-from core.scene import SceneGeometry
-from core.smoothing import Setpoint
-from safety.monitor import Monitor, capsule_reach_m, joint_travel_bound
+from hotstick.core.kinematics import Kinematics
+from hotstick.core.robot import HOME_Q_RAD, N_JOINTS, RobotDescription, ToolSpec
+from hotstick.core.scene import SceneGeometry
+from hotstick.core.smoothing import Setpoint
+from hotstick.safety.monitor import Monitor, capsule_reach_m, joint_travel_bound
 
 TOOL = ToolSpec(length_m=1.2, radius_m=0.03)
 KIN = Kinematics(RobotDescription(tool=TOOL))
@@ -119,7 +119,7 @@ def test_no_joint_in_a_stop_is_faster_than_the_bound_the_check_assumes(v, a):
     # (Ruckig's jerk-limited stop, as the monitor computes it); a joint at rest stays at rest.
     import ruckig
 
-    from core.robot import DDDQ_MAX_RAD_S3, DDQ_MAX_RAD_S2, DQ_MAX_RAD_S
+    from hotstick.core.robot import DDDQ_MAX_RAD_S3, DDQ_MAX_RAD_S2, DQ_MAX_RAD_S
 
     v0, a0 = np.asarray(v) * DQ_MAX_RAD_S, np.asarray(a) * DDQ_MAX_RAD_S2
     otg, inp, traj = ruckig.Ruckig(N_JOINTS), ruckig.InputParameter(N_JOINTS), ruckig.Trajectory(N_JOINTS)
@@ -140,7 +140,7 @@ def test_an_interval_whose_bound_fails_is_sampled_finer_and_passes_when_the_path
     # interval (the tool's full reach times the wrist's travel) cannot show it clear, the finer
     # samples do, and the stop passes. (Without the refinement the shipped liveline policy's final
     # approaches to its conductor were refused 505 times in three episodes, each falsely.)
-    from core.robot import DDQ_MAX_RAD_S2
+    from hotstick.core.robot import DDQ_MAX_RAD_S2
 
     sp, far, k = _fast_swing()
     samples, speeds, duration = far._qs.copy(), far._vs.copy(), far._traj.duration

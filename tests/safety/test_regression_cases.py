@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.kinematics import Kinematics
-from core.robot import DDQ_MAX_RAD_S2, DQ_MAX_RAD_S, Q_MAX_RAD, RobotDescription
-from core.scenario import parse_scenario
-from core.scene import SceneGeometry
-from safety.filter import FilterStatus, SafetyConfig
-from safety.layer import SafetyLayer
+from hotstick.core.kinematics import Kinematics
+from hotstick.core.robot import DDQ_MAX_RAD_S2, DQ_MAX_RAD_S, Q_MAX_RAD, RobotDescription
+from hotstick.core.scenario import parse_scenario
+from hotstick.core.scene import SceneGeometry
+from hotstick.safety.filter import FilterStatus, SafetyConfig
+from hotstick.safety.layer import SafetyLayer
 
 CASES = np.load(Path(__file__).with_name("cases.npz"))
 _layers: dict[tuple[int, int], SafetyLayer] = {}
@@ -55,7 +55,7 @@ def test_stored_case(i):
         assert not v.any()
     else:
         assert np.all(np.abs(v - v_prev) <= 3 * DDQ_MAX_RAD_S2 * f.cfg.cycle_s + 1e-9)
-        *_, lo, hi, _, _ = f._cycle(q, v_prev, v_nom, dq, ddq, *f._cycle._args[5:])
+        lo, hi = f.joint_bounds(q, v_prev, v_nom, dq, ddq)
         assert np.all(v >= lo - 1e-9) and np.all(v <= hi + 1e-9)
     # The whole layer from that setpoint: a finite, in-limit setpoint, or a brake with a cause.
     layer.rearm(q, dq)

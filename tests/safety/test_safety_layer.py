@@ -3,14 +3,14 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from core.kinematics import Kinematics
-from core.observation import ObservationBuilder
-from core.robot import DDDQ_MAX_RAD_S3, DDQ_MAX_RAD_S2, DQ_MAX_RAD_S, HOME_Q_RAD, Q_MAX_RAD, RobotDescription
-from core.scene import SceneGeometry
-from core.smoothing import JerkLimitedSmoother, Setpoint
-from safety.filter import FilterStatus, SafetyConfig, SafetyFilter
-from safety.layer import SafetyLayer
-from sim.episodes import default_scenario
+from hotstick.core.kinematics import Kinematics
+from hotstick.core.observation import ObservationBuilder
+from hotstick.core.robot import DDDQ_MAX_RAD_S3, DDQ_MAX_RAD_S2, DQ_MAX_RAD_S, HOME_Q_RAD, Q_MAX_RAD, RobotDescription
+from hotstick.core.scene import SceneGeometry
+from hotstick.core.smoothing import JerkLimitedSmoother, Setpoint
+from hotstick.safety.filter import FilterStatus, SafetyConfig, SafetyFilter
+from hotstick.safety.layer import SafetyLayer
+from hotstick.sim.episodes import default_scenario
 
 SC = default_scenario("liveline")
 KIN = Kinematics(RobotDescription(tool=SC.tool))
@@ -91,7 +91,7 @@ def test_solved_results_satisfy_every_constraint(qp, offset, cmd, v_prev):
     if r.stop_cycle:  # the stop look-ahead: zero for one cycle, the setpoint follows its own stop
         assert not v.any() and r.active == "stop look-ahead"
         return
-    out = qp._cycle(q, v_prev, cmd, v_prev, np.zeros(6), *qp._cycle._args[5:])
+    out = qp.cycle_terms(q, v_prev, cmd, v_prev, np.zeros(6))
     _, _, rows, rhs, rhs_braking, _, _, _, lo, hi, _, _ = out
     assert np.all(v >= lo - 1e-9) and np.all(v <= hi + 1e-9)
     # Every barrier row, in the QP's variables (unit-norm rows, u = (v - v_prev) / (a dt)), holds to
@@ -107,7 +107,7 @@ def test_starting_inside_the_margin_only_moves_away_or_stops():
     for c in raw["conductors"]:
         c["p0"][2] -= 0.75
         c["p1"][2] -= 0.75
-    from core.scenario import parse_scenario
+    from hotstick.core.scenario import parse_scenario
 
     low = parse_scenario(raw)
     scene = SceneGeometry.from_scenario(low)
@@ -221,7 +221,7 @@ def test_the_filters_stop_displacement_matches_ruckigs_stop():
     import casadi as ca
     import ruckig
 
-    from safety.filter import _stop_displacement
+    from hotstick.safety.filter import _stop_displacement
 
     otg, inp, tr = ruckig.Ruckig(6), ruckig.InputParameter(6), ruckig.Trajectory(6)
     inp.control_interface = ruckig.ControlInterface.Velocity
@@ -274,8 +274,8 @@ def test_the_tool_keeps_off_non_target_conductors_by_their_position_uncertainty_
     # the surveyed ones. The filter's and the monitor's tool rows to every conductor but the target
     # add it (the 10,000-episode verification found the tool pressed on a true conductor that the
     # monitor, at 30 mm from the surveyed one, had let its stop end on).
-    from core.observation import N_ARM
-    from safety.monitor import monitor_rows
+    from hotstick.core.observation import N_ARM
+    from hotstick.safety.monitor import monitor_rows
 
     u, cfg = 0.03, TEST_CFG
     qp = SafetyFilter(KIN, SCENE, position_uncertainty_m=u, target_conductor=TC, config=cfg)

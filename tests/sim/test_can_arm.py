@@ -8,8 +8,8 @@ import canopen
 import numpy as np
 import pytest
 
-from core import cia402
-from core.can_frames import (
+from hotstick.core import cia402
+from hotstick.core.can_frames import (
     COMMAND_BASE,
     FEEDBACK_BASE,
     E2EReceiver,
@@ -20,8 +20,8 @@ from core.can_frames import (
     rad_to_counts,
     unpack_feedback,
 )
-from sim.can_arm import EDS_PATH, NODE_IDS, SYNC_COB, SimulatedArm
-from sim.episodes import default_scenario
+from hotstick.sim.can_arm import EDS_PATH, NODE_IDS, SYNC_COB, SimulatedArm
+from hotstick.sim.episodes import default_scenario
 
 SC = default_scenario("liveline")
 
@@ -218,8 +218,8 @@ def test_realtime_drives_run_one_cycle_per_sync_and_their_own_clock_without_it(r
 def _pressing_configuration():
     """Joint positions with the tool pressed on its target conductor, from the task: the scripted
     reach to the default episode's target, run with the target moved 0.3 m along the line."""
-    from sim.episodes import FixedEpisode
-    from sim.task import NO_RANDOMIZATION, TaskConfig, make_env
+    from hotstick.sim.episodes import FixedEpisode
+    from hotstick.sim.task import NO_RANDOMIZATION, TaskConfig, make_env
     from tests.sim.test_task import pressing_episode
 
     scenario, reach = pressing_episode()

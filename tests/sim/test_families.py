@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from core.clearance import minimum_approach_distance_m
-from core.scenario import parse_scenario
-from sim.families import LIVELINE, PAPER, EpisodeSampler, family_scene, generate
+from hotstick.core.clearance import minimum_approach_distance_m
+from hotstick.core.scenario import parse_scenario
+from hotstick.sim.families import LIVELINE, PAPER, EpisodeSampler, family_scene, generate
 
 
 def test_liveline_scenes_stay_in_the_envelope():

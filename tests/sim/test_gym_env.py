@@ -2,8 +2,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.utils.env_checker import check_env
 
-import sim.gym_env  # noqa: F401  (registers the id)
-from sim.gym_env import ENV_ID, LiveLineReachEnv
+import hotstick.sim.gym_env  # noqa: F401  (registers the id)
+from hotstick.sim.gym_env import ENV_ID, LiveLineReachEnv
 
 
 def test_env_checker_passes():

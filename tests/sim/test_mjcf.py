@@ -2,10 +2,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from core.robot import DQ_MAX_RAD_S, TAU_MAX_NM
-from core.scenario import load_scenario
-from sim.episodes import shipped_scenarios
-from sim.mjcf import build_mjcf
+from hotstick.core.robot import DQ_MAX_RAD_S, TAU_MAX_NM
+from hotstick.core.scenario import load_scenario
+from hotstick.sim.episodes import shipped_scenarios
+from hotstick.sim.mjcf import build_mjcf
 
 
 @pytest.mark.parametrize("path", shipped_scenarios(), ids=lambda p: p.stem)

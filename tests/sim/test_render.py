@@ -1,9 +1,9 @@
 import numpy as np
 
-from sim.episodes import FixedEpisode, default_scenario
-from sim.render import render_episode
-from sim.scripted import ScriptedReach
-from sim.task import Outcome, make_env
+from hotstick.sim.episodes import FixedEpisode, default_scenario
+from hotstick.sim.render import render_episode
+from hotstick.sim.scripted import ScriptedReach
+from hotstick.sim.task import Outcome, make_env
 
 
 def test_png_still_and_video(tmp_path):

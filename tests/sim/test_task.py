@@ -3,11 +3,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from core.observation import LAYOUT, SLICES
-from core.robot import HOME_Q_RAD
-from sim.episodes import FixedEpisode, ListedEpisodes, RandomTargets, default_scenario, episode_source
-from sim.scripted import ScriptedReach
-from sim.task import NO_RANDOMIZATION, Outcome, TaskConfig, make_env
+from hotstick.core.observation import LAYOUT, SLICES
+from hotstick.core.robot import HOME_Q_RAD
+from hotstick.sim.episodes import FixedEpisode, ListedEpisodes, RandomTargets, default_scenario, episode_source
+from hotstick.sim.scripted import ScriptedReach
+from hotstick.sim.task import NO_RANDOMIZATION, Outcome, TaskConfig, make_env
 
 
 def _run(env, policy, seed_actions=0):
@@ -126,7 +126,7 @@ def test_driving_the_arm_into_the_ground_is_a_collision():
 
 
 def test_entering_the_clearance_ends_the_episode():
-    from core.scenario import parse_scenario
+    from hotstick.core.scenario import parse_scenario
 
     sc = default_scenario("liveline")
     # The same scene with the line lowered by 0.7 m: the folded start pose is inside the MAD.
@@ -169,7 +169,7 @@ def test_action_delay_of_one_step():
 
 
 def test_applied_command_is_acceleration_limited():
-    from core.robot import DDQ_MAX_RAD_S2, DQ_MAX_RAD_S
+    from hotstick.core.robot import DDQ_MAX_RAD_S2, DQ_MAX_RAD_S
 
     cfg = TaskConfig(sim2real=NO_RANDOMIZATION, jerk_limited=False)
     env = make_env(FixedEpisode(default_scenario("paper"), 0), cfg, seed=0)
@@ -189,8 +189,8 @@ def test_applied_command_is_acceleration_limited():
 
 
 def test_observation_carries_the_command_sent_to_the_drives():
-    from core.observation import SLICES
-    from core.robot import DQ_MAX_RAD_S
+    from hotstick.core.observation import SLICES
+    from hotstick.core.robot import DQ_MAX_RAD_S
 
     env = make_env(FixedEpisode(default_scenario("paper"), 0), TaskConfig(sim2real=NO_RANDOMIZATION), seed=0)
     env.reset()
@@ -214,8 +214,8 @@ def test_observation_carries_the_command_sent_to_the_drives():
 def test_commands_reach_the_joints_jerk_limited():
     # Every physics step the setpoint moves toward the command as the controller's smoother moves it,
     # and the joints follow it through the drives' position loop.
-    from core.robot import DDDQ_MAX_RAD_S3, DDQ_MAX_RAD_S2, DQ_MAX_RAD_S
-    from core.smoothing import JerkLimitedSmoother
+    from hotstick.core.robot import DDDQ_MAX_RAD_S3, DDQ_MAX_RAD_S2, DQ_MAX_RAD_S
+    from hotstick.core.smoothing import JerkLimitedSmoother
 
     env = make_env(FixedEpisode(default_scenario("paper"), 0), TaskConfig(sim2real=NO_RANDOMIZATION), seed=0)
     env.reset()
@@ -311,7 +311,7 @@ def pressing_episode():
 
 
 def test_the_tool_on_its_line_short_of_the_target_is_counted_and_costs_what_the_reward_says():
-    from sim.task import RewardConfig
+    from hotstick.sim.task import RewardConfig
 
     scenario, reach = pressing_episode()
     runs = {}

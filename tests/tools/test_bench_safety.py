@@ -1,7 +1,7 @@
 def test_bench_safety_prints_every_stage_and_how_it_was_scheduled(capsys):
     # A tiny run: the figures themselves are not asserted (shared machines are noisy), only that every
     # stage is timed on the recorded cycles and the scheduling it ran under is said.
-    from tools.bench_safety import main
+    from hotstick.tools.bench_safety import main
 
     assert main(["--episodes", "1", "--seconds", "0.2"]) == 0
     out = capsys.readouterr().out

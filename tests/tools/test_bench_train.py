@@ -1,7 +1,7 @@
 def test_bench_train_times_every_part_of_a_step_and_their_sum(capsys):
     # A tiny run on real parts: the figures are not asserted (shared machines are noisy), only that
     # each part is timed, the shares of a step add up to it, and the peer ratio is printed.
-    from tools.cli import main
+    from hotstick.tools.cli import main
 
     assert main(["bench", "train", "--steps", "20", "--blocks", "1", "--fill", "300"]) == 0
     out = capsys.readouterr().out

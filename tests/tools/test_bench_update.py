@@ -1,7 +1,7 @@
 def test_bench_update_times_both_thread_counts_and_prints_their_ratio(capsys):
     # A tiny run: the figures are not asserted (shared machines are noisy), only that both thread
     # counts are timed on real updates and their ratio is printed.
-    from tools.bench_update import main
+    from hotstick.tools.bench_update import main
 
     assert main(["--threads", "2", "--updates", "3", "--blocks", "1"]) == 0
     out = capsys.readouterr().out

@@ -4,8 +4,8 @@ import sys
 
 import numpy as np
 
-from core.scenario import load_scenario
-from tools.cli import main
+from hotstick.core.scenario import load_scenario
+from hotstick.tools.cli import main
 
 GOOD = {
     "schema": "hotstick.scenario/1",
@@ -33,7 +33,16 @@ def test_bad_scenario_is_one_line_without_traceback(tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({**GOOD, "conductors": [{**GOOD["conductors"][0], "radius_m": 0}]}))
     proc = subprocess.run(
-        [sys.executable, "-m", "tools.cli", "render", "--scenario", str(bad), "--out", str(tmp_path / "x.png")],
+        [
+            sys.executable,
+            "-m",
+            "hotstick.tools.cli",
+            "render",
+            "--scenario",
+            str(bad),
+            "--out",
+            str(tmp_path / "x.png"),
+        ],
         capture_output=True,
         text=True,
     )
@@ -77,7 +86,7 @@ def test_list_and_envelope(capsys):
 
 
 def test_eval_takes_an_onnx_artifact_with_the_safety_layer_on(tmp_path):
-    from tools.shipped import shipped_policy
+    from hotstick.deploy.shipped import shipped_policy
 
     out = tmp_path / "eval.json"
     args = ["eval", "--policy", str(shipped_policy("paper")), "--scenarios", "paper", "--episodes", "2"]
@@ -91,7 +100,7 @@ def test_eval_takes_an_onnx_artifact_with_the_safety_layer_on(tmp_path):
 
 
 def test_eval_of_one_episode_runs_only_that_target_and_refuses_a_missing_one(tmp_path, capsys):
-    from tools.shipped import shipped_policy
+    from hotstick.deploy.shipped import shipped_policy
 
     out = tmp_path / "single.json"
     args = ["eval", "--policy", str(shipped_policy("paper")), "--scenarios", "paper", "--episodes", "3", "--quiet"]

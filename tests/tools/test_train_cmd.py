@@ -1,7 +1,7 @@
 from pathlib import Path
 
-from learn.config import TrainConfig
-from tools.train_cmd import recorded_config
+from hotstick.learn.config import TrainConfig
+from hotstick.tools.train_cmd import recorded_config
 
 
 def test_a_run_without_a_readable_config_is_labelled_with_the_defaults(tmp_path: Path):
@@ -15,8 +15,8 @@ def test_a_run_without_a_readable_config_is_labelled_with_the_defaults(tmp_path:
 
 
 def test_the_family_sets_the_budget_and_the_floor_unless_they_are_given(tmp_path: Path):
-    from learn.config import FAMILY_DEFAULTS, from_jsonable, load_config_file, to_jsonable
-    from tools.train_cmd import parse_train_options
+    from hotstick.learn.config import FAMILY_DEFAULTS, from_jsonable, load_config_file, to_jsonable
+    from hotstick.tools.train_cmd import parse_train_options
 
     paper, liveline = parse_train_options([]), parse_train_options(["--family", "liveline"])
     assert (paper.total_steps, paper.clearance_floor) == (600_000, 0.2)
@@ -39,8 +39,8 @@ def test_the_family_sets_the_budget_and_the_floor_unless_they_are_given(tmp_path
 
 
 def test_a_preset_comes_before_the_config_file_and_the_flags(tmp_path: Path):
-    from learn.config import PAPER_PRESET, read_config_file
-    from tools.train_cmd import parse_train_options
+    from hotstick.learn.config import PAPER_PRESET, read_config_file
+    from hotstick.tools.train_cmd import parse_train_options
 
     paper = parse_train_options(["--preset", "paper"])
     assert all(getattr(paper, k) == v for k, v in PAPER_PRESET.items())

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from core.observation import LAYOUT
-from learn.export import export_policy, policy_metadata
-from learn.networks import Actor
-from tools.cli import main
+from hotstick.core.observation import LAYOUT
+from hotstick.learn.export import export_policy, policy_metadata
+from hotstick.learn.networks import Actor
+from hotstick.tools.cli import main
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +61,7 @@ def test_hil_runs_the_whole_path_and_writes_the_report(tmp_path, small_policy):
     assert code == (0 if r["invariants_ok"] else 1)
     assert r["invariants_ok"]
     # 6 commands, SYNC and 12 feedback frames a cycle at the default 100 Hz, plus 7 heartbeats (docs/hil.md).
-    from deploy.can_master import frame_bits_worst_case
+    from hotstick.deploy.can_master import frame_bits_worst_case
 
     per_cycle = 18 * frame_bits_worst_case(8) + frame_bits_worst_case(0)
     expected = (per_cycle / r["cycle_s"] + 7 * frame_bits_worst_case(1) / 0.05) / 1e6
@@ -101,14 +101,14 @@ def test_realtime_mode_runs_on_the_wall_clock(tmp_path, small_policy, arm_proces
     assert all(v.startswith(("SCHED_FIFO 50", "SCHED_OTHER (")) for v in r["scheduling"].values())
 
 
-def test_realtime_runs_with_short_gil_slices_and_restores_them():
+def test_realtime_runs_withshort_gil_slices_and_restores_them():
     import sys
 
-    from tools.hil import _short_gil_slices
+    from hotstick.harness.hil import short_gil_slices
 
     before = sys.getswitchinterval()
-    with _short_gil_slices(True):
+    with short_gil_slices(True):
         assert sys.getswitchinterval() < 1e-3 < before  # shorter than a 4 ms cycle's share
     assert sys.getswitchinterval() == before
-    with _short_gil_slices(False):
+    with short_gil_slices(False):
         assert sys.getswitchinterval() == before

@@ -1,7 +1,7 @@
 """`hotstick hil-faults`: every fault kind once, injected while a policy moves the arm, with the
 measured detection and reaction times: the fault catalogue of docs/hil.md.
 
-`tests/tools/test_faults.py` injects each kind under a policy that holds still, so a stop there can
+`tests/harness/test_faults.py` injects each kind under a policy that holds still, so a stop there can
 only come from the fault; here the shipped policy is driving, so the figures say how long a real
 approach takes to detect the fault and bring the arm to rest from the speed it had.
 """
@@ -12,10 +12,10 @@ import json
 from collections.abc import Callable
 from pathlib import Path
 
-from core.io import atomic_write_text
-from core.scenario import Scenario
-from tools.faults import KINDS, PARAMS, Fault
-from tools.hil import hil
+from hotstick.core.io import atomic_write_text
+from hotstick.core.scenario import Scenario
+from hotstick.harness.faults import KINDS, PARAMS, Fault
+from hotstick.harness.hil import hil
 
 
 def catalogue(

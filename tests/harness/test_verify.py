@@ -1,6 +1,6 @@
 import json
 
-from tools.cli import main
+from hotstick.tools.cli import main
 
 
 def test_adversarial_episodes_through_the_layer_break_nothing(tmp_path, capsys):
@@ -26,7 +26,7 @@ def test_adversarial_episodes_through_the_layer_break_nothing(tmp_path, capsys):
     assert all(v["episodes"] == 40 for v in r["per_policy"].values())
     assert len(list((tmp_path / "report.json.parts").glob("chunk-*.json"))) == 8
     # The figures of the run, from its chunks.
-    from tools.verify_figures import main as figures
+    from hotstick.tools.verify_figures import main as figures
 
     assert figures([str(tmp_path / "report.json.parts"), "--out", str(tmp_path / "fig")]) == 0
     for name in ("clearance", "compute"):
@@ -40,7 +40,7 @@ def _counts(r: dict) -> dict:
 
 
 def test_a_verification_resumes_and_extends_from_its_chunks(tmp_path):
-    from tools.verify_safety import verify
+    from hotstick.harness.verify import verify
 
     kw = dict(families=("paper", "liveline"), seed=5, duration_s=0.2, policy_path=None, chunk_size=2)
     parts = tmp_path / "r.json.parts"
@@ -65,7 +65,7 @@ def test_chunks_of_a_different_verification_are_refused(tmp_path, capsys):
 
 
 def test_chunks_computed_by_other_code_are_refused(tmp_path, capsys, monkeypatch):
-    import tools.verify_safety as vs
+    import hotstick.harness.verify as vs
 
     out = tmp_path / "r.json"
     args = ["verify-safety", "--episodes", "1", "--duration-s", "0.1", "--seed", "1", "--json", str(out)]
@@ -82,12 +82,13 @@ def test_the_policy_behind_the_layer_sees_the_setpoints_the_layer_sent():
     # zeros of a task whose own step (which would set them) is never called.
     import numpy as np
 
-    from core.observation import SLICES
-    from core.robot import DQ_MAX_RAD_S
-    from safety.layer import SafetyConfig
-    from sim.episodes import FixedEpisode, default_scenario
-    from sim.task import TaskConfig, make_env
-    from tools.verify_safety import LayerPerScene, run_episode
+    from hotstick.core.observation import SLICES
+    from hotstick.core.robot import DQ_MAX_RAD_S
+    from hotstick.harness.adversaries import LayerPerScene
+    from hotstick.harness.verify import run_episode
+    from hotstick.safety.layer import SafetyConfig
+    from hotstick.sim.episodes import FixedEpisode, default_scenario
+    from hotstick.sim.task import TaskConfig, make_env
 
     env = make_env(FixedEpisode(default_scenario("paper"), 0), TaskConfig(), seed=0)
     seen = []
@@ -129,7 +130,7 @@ def test_killing_a_verification_ends_its_workers(tmp_path):
         return out
 
     args = ["verify-safety", "--episodes", "400", "--duration-s", "0.5", "--workers", "2"]
-    proc = subprocess.Popen([sys.executable, "-m", "tools.cli", *args, "--json", str(tmp_path / "r.json")])
+    proc = subprocess.Popen([sys.executable, "-m", "hotstick.tools.cli", *args, "--json", str(tmp_path / "r.json")])
     try:
         deadline = time.monotonic() + 120
         while len(kids := workers_of(proc.pid)) < 2 and time.monotonic() < deadline:

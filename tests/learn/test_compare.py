@@ -2,7 +2,8 @@ import json
 
 import pytest
 
-from tools.compare_evals import compare, main, mcnemar_exact_p
+from hotstick.learn.compare import compare, mcnemar_exact_p
+from hotstick.tools.compare_evals import main
 
 
 def _report(outcomes: str, seed: int = 30000) -> dict:

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from core.observation import LAYOUT
-from learn.export import export_policy, policy_metadata
-from learn.networks import Actor
-from tools.cli import main
-from tools.faults import PARAMS
+from hotstick.core.observation import LAYOUT
+from hotstick.harness.faults import PARAMS
+from hotstick.learn.export import export_policy, policy_metadata
+from hotstick.learn.networks import Actor
+from hotstick.tools.cli import main
 
 
 @pytest.fixture(scope="module")
@@ -115,7 +115,7 @@ def test_a_target_inside_the_clearance_is_not_followed_into_it(tmp_path):
     # the nearest energized conductor. The layer must keep every conductive part out of the MAD.
     import yaml
 
-    from tools.shipped import shipped_policy
+    from hotstick.deploy.shipped import shipped_policy
 
     plan = tmp_path / "plan.yaml"
     plan.write_text(yaml.safe_dump({"faults": [{"kind": "target_in_clearance", "cycle": 10}]}))

@@ -1,7 +1,7 @@
 import json
 import shutil
 
-from tools.cli import main
+from hotstick.tools.cli import main
 
 
 def test_a_tiny_sweep_trains_evaluates_and_tabulates(tmp_path):

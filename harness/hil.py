@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import math
 import sys
 import time
 import uuid
@@ -25,19 +24,20 @@ from pathlib import Path
 
 import numpy as np
 
-from core import cia402
-from core.io import atomic_write_bytes, atomic_write_text
-from core.scenario import Scenario
-from deploy.can_master import CanMaster, frame_bits_worst_case
-from deploy.controller import Controller, ControllerState
-from deploy.gc_quiet import frozen_heap
-from deploy.onnx_policy import OnnxPolicy
-from deploy.scheduling import realtime_priority
-from sim.can_arm import REST_RAD_S, SimulatedArm
+from hotstick.core import cia402
+from hotstick.core.io import atomic_write_text
+from hotstick.core.scenario import Scenario
+from hotstick.deploy.can_master import CanMaster, frame_bits_worst_case
+from hotstick.deploy.controller import Controller, ControllerState
+from hotstick.deploy.onnx_policy import OnnxPolicy
+from hotstick.deploy.scheduling import realtime_priority
+from hotstick.harness.arm_process import arm_elsewhere, arm_stats
+from hotstick.harness.hil_report import markdown, write_plots
+from hotstick.sim.can_arm import SimulatedArm
 
 
 @contextlib.contextmanager
-def _short_gil_slices(on: bool, interval_s: float = 2e-4):
+def short_gil_slices(on: bool, interval_s: float = 2e-4):
     """Realtime: the controller shares the interpreter with the drives' clock and the bus threads.
     Python hands the GIL to a waiting thread only every `sys.getswitchinterval()` (5 ms by default,
     more than a 4 ms cycle), so a controller waking for its cycle could wait a whole period."""
@@ -48,97 +48,6 @@ def _short_gil_slices(on: bool, interval_s: float = 2e-4):
         yield
     finally:
         sys.setswitchinterval(old)
-
-
-UDP_GROUP = "239.74.163.2"
-"""Multicast group of the two-process realtime bus (python-can's udp_multicast, over loopback)."""
-
-
-def _free_udp_port() -> int:
-    """A UDP port no socket holds now: one private bus per run, even with runs side by side."""
-    import socket
-
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("", 0))
-        return s.getsockname()[1]
-
-
-def _arm_stats(arm: SimulatedArm) -> dict:
-    """What the report needs from the physics side (counted every physics step)."""
-    return {
-        "late_physics_cycles": arm.late_cycles,
-        "free_physics_cycles": arm.free_cycles,
-        "physics_steps": arm.physics_steps,
-        "clearance_violations": arm.clearance_violations,
-        "collisions": arm.collisions,
-        "first_collision": arm.first_collision,
-        "line_contact_steps": arm.line_contact_steps,
-        "limit_violations": arm.limit_violations,
-        "min_clearance_m": arm.min_margin_m if math.isfinite(arm.min_margin_m) else None,
-        "at_rest": bool(np.all(np.abs(arm.physics.data.qvel[:6]) < REST_RAD_S)),
-        "drive_states": [d.state.value for d in arm.drives],
-    }
-
-
-def _arm_process(conn, scenario: dict, k: int, port: int, cycle_s: float, rt_priority: int) -> None:
-    """The simulated arm in its own interpreter, on the udp_multicast bus, until told to stop; then its
-    counts back through the pipe. A controller and its drives are separate machines: in one process the
-    drives' physics and the controller share one interpreter lock and take turns, on a 2-core machine
-    the largest source of missed deadlines."""
-    from core.scenario import parse_scenario
-
-    try:
-        # The arm's threads (its clock, the bus's notifier) start inside and inherit the priority.
-        with realtime_priority(rt_priority) as obtained:
-            sc = parse_scenario(scenario)
-            ep = sc.episodes[k]
-            arm = SimulatedArm(
-                sc,
-                ep.q0_rad,
-                interface="udp_multicast",
-                channel=UDP_GROUP,
-                cycle_s=cycle_s,
-                mode="realtime",
-                bus_options={"port": port},
-            )
-            with arm, frozen_heap():  # the drives' clock must not wait out a full collection either
-                arm.set_target_conductor(ep.target_conductor, ep.target_xyz)
-                conn.send("ready")
-                conn.recv()  # the controller's run is over
-        conn.send({**_arm_stats(arm), "arm_scheduling": obtained})
-    except Exception as exc:  # report, do not hang the parent
-        conn.send({"error": f"{type(exc).__name__}: {exc}"})
-
-
-@contextlib.contextmanager
-def _arm_elsewhere(scenario: Scenario, k: int, cycle_s: float, rt_priority: int):
-    """Start the arm's process; yield (bus arguments for the controller, a function returning the
-    arm's counts once the run is over)."""
-    import multiprocessing
-
-    ctx = multiprocessing.get_context("spawn")
-    ours, theirs = ctx.Pipe()
-    port = _free_udp_port()
-    args = (theirs, scenario.to_dict(), k, port, cycle_s, rt_priority)
-    proc = ctx.Process(target=_arm_process, args=args, daemon=True)
-    proc.start()
-    try:
-        msg = ours.recv() if ours.poll(120) else "no answer in 120 s"
-        if msg != "ready":
-            raise RuntimeError(f"the simulated arm's process did not start: {msg}")
-
-        def finish() -> dict:
-            ours.send("stop")
-            got = ours.recv() if ours.poll(30) else {"error": "no counts in 30 s"}
-            if "error" in got:
-                raise RuntimeError(f"the simulated arm's process failed: {got['error']}")
-            return got
-
-        yield {"interface": "udp_multicast", "channel": UDP_GROUP, "bus_options": {"port": port}}, finish
-    finally:
-        proc.join(timeout=10)
-        if proc.is_alive():
-            proc.kill()
 
 
 def run_episode(
@@ -163,13 +72,13 @@ def run_episode(
         if plan:
             raise ValueError("fault plans reach into the simulated arm: run them with the arm in this process")
         with (
-            _arm_elsewhere(scenario, k, cycle_s, rt_priority) as (bus, finish),
+            arm_elsewhere(scenario, k, cycle_s, rt_priority) as (bus, finish),
             realtime_priority(rt_priority) as scheduling,
         ):
             with CanMaster(log_path=out / f"bus-{k}.log", log_tap=True, **bus) as master:
                 ctl = Controller(scenario, ep, policy, master, cycle_s=cycle_s, mode=mode)
                 n0, t_run = len(master.sent_frames), time.perf_counter()
-                with _short_gil_slices(True):
+                with short_gil_slices(True):
                     ctl.run(duration_s)
                 run_wall_s = time.perf_counter() - t_run
                 frames = master.sent_frames[n0:]  # the bus load of the run, not of the set-up before it
@@ -187,11 +96,11 @@ def run_episode(
                 ctl = Controller(scenario, ep, policy, master, cycle_s=cycle_s, mode=mode)
                 injector = None
                 if plan:
-                    from tools.faults import Injector
+                    from hotstick.harness.faults import Injector
 
                     injector = Injector(plan, arm)
                 n0, t_run = len(master.sent_frames), time.perf_counter()
-                with _short_gil_slices(mode == "realtime"):
+                with short_gil_slices(mode == "realtime"):
                     ctl.run(duration_s, fault_hook=injector)
                 run_wall_s = time.perf_counter() - t_run
                 if master.bus_off and mode == "lockstep":
@@ -208,7 +117,7 @@ def run_episode(
                 if mode == "lockstep":
                     arm.settle(1.0)
                 frames = master.sent_frames[n0:]
-        stats = _arm_stats(arm)
+        stats = arm_stats(arm)
         arm_scheduling = scheduling  # one process: the arm's threads share the controller's
     cycles = len(ctl.telemetry.t_s)
     # Bus time: cycles x period in lockstep; in realtime the wall time the run took (the drives
@@ -246,57 +155,6 @@ def run_episode(
         "arm_process": arm_process,
         "scheduling": {"controller": scheduling, "arm": arm_scheduling},
     }
-
-
-def _plots(out: Path, scenario: Scenario, k: int, bitrate: int, cycle_s: float, load: float) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from core.robot import DQ_MAX_RAD_S
-
-    tel = np.load(out / f"telemetry-{k}.npz")
-    t = tel["t_s"]
-    fig, ax = plt.subplots(figsize=(7, 3.5), dpi=110)
-    ax.plot(t, np.minimum(tel["min_margin_m"], 2.0), label="closest conductive capsule beyond the MAD")
-    ax.axhline(0.0, color="r", lw=1, label=f"MAD ({scenario.clearance_m:.2f} m)")
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("margin (m)")
-    ax.legend(loc="best")
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out / "clearance.png")
-    plt.close(fig)
-    fig, axes = plt.subplots(2, 1, figsize=(7, 5), dpi=110, sharex=True)
-    axes[0].plot(t, tel["q_rad"])
-    axes[0].set_ylabel("q (rad)")
-    axes[1].plot(t, tel["dq_rad_s"])
-    for lim in np.unique(DQ_MAX_RAD_S):
-        axes[1].axhline(lim, color="r", lw=0.8)
-        axes[1].axhline(-lim, color="r", lw=0.8)
-    axes[1].set_ylabel("dq (rad/s)")
-    axes[1].set_xlabel("time (s)")
-    fig.tight_layout()
-    fig.savefig(out / "joints.png")
-    plt.close(fig)
-    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=110)
-    ax.hist(tel["compute_us"], bins=60)
-    ax.axvline(cycle_s * 1e6, color="r", label=f"period {cycle_s * 1e6:.0f} us")
-    ax.set_xlabel("cycle compute (us)")
-    ax.set_yscale("log")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(out / "cycle_time.png")
-    plt.close(fig)
-    fig, ax = plt.subplots(figsize=(4, 3.5), dpi=110)
-    ax.bar(["bus load"], [100 * load])
-    ax.axhline(70, color="r", lw=1, label="70 % ceiling")
-    ax.set_ylabel(f"% of {bitrate / 1e6:g} Mbit/s")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(out / "bus_load.png")
-    plt.close(fig)
 
 
 def _jitter(runs: list[dict], cycle_s: float) -> dict:
@@ -376,30 +234,6 @@ def hil(
     }
     report["invariants_ok"] = report["clearance_violations"] == report["collisions"] == report["limit_violations"] == 0
     atomic_write_text(out / "report.json", json.dumps(report, indent=1, default=float))
-    _plots(out, scenario, episodes[0], bitrate, cycle_s, load)
-    md = [
-        f"# HIL report: {scenario.name}, {len(runs)} episode(s), {mode} at {1 / cycle_s:g} Hz",
-        "",
-        f"- success rate {report['success_rate']:.2f}; invariants {'held' if report['invariants_ok'] else 'BROKEN'}",
-        f"- clearance violations {report['clearance_violations']}, collisions {report['collisions']}, "
-        f"limit violations {report['limit_violations']} (physics steps)",
-        f"- cycle compute p50 {report['cycle_time_us']['p50']:.0f} us, p99 {report['cycle_time_us']['p99']:.0f} us, "
-        f"max {report['cycle_time_us']['max']:.0f} us; deadline misses {report['deadline_misses']}",
-        f"- bus load {100 * load:.1f} % of {bitrate / 1e6:g} Mbit/s (worst-case stuffing)",
-        "- stops: "
-        + (
-            "; ".join(
-                f"ep {s['episode']} cycle {s['cycle']}: {s['cause']}"
-                + (" (tool on its line)" if s["tool_on_line"] else "")
-                for s in report["stops"]
-            )
-            or "none"
-        ),
-        f"- the tool touched its target conductor short of the target in {report['line_contact_episodes']} of "
-        f"{len(runs)} episode(s) (allowed; a tool held by the line makes the arm lag its setpoints)",
-        "",
-        "![clearance](clearance.png) ![joints](joints.png) ![cycle time](cycle_time.png) ![bus](bus_load.png)",
-        "",
-    ]
-    atomic_write_bytes(out / "report.md", "\n".join(md).encode())
+    write_plots(out, scenario, episodes[0], bitrate, cycle_s, load)
+    atomic_write_text(out / "report.md", markdown(report, bitrate))
     return report

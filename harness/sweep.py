@@ -18,12 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
-from core.io import atomic_write_text
+from hotstick.core.io import atomic_write_text
 
 
 def _launch(args: list[str], log: Path) -> subprocess.Popen:
     f = log.open("a")
-    return subprocess.Popen([sys.executable, "-m", "tools.cli", *args], stdout=f, stderr=subprocess.STDOUT)
+    return subprocess.Popen([sys.executable, "-m", "hotstick.tools.cli", *args], stdout=f, stderr=subprocess.STDOUT)
 
 
 def _run_all(jobs: list[tuple[list[str], Path]], parallel: int, label: str) -> list[int]:
@@ -69,7 +69,7 @@ def sweep(
     eval_episodes: int,
     eval_seed: int,
 ) -> int:
-    from learn.curves import episodes_to_converge, plot_curves, read_progress
+    from hotstick.learn.curves import episodes_to_converge, plot_curves, read_progress
 
     out.mkdir(parents=True, exist_ok=True)
     train_jobs, runs = [], {}

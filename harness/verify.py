@@ -1,21 +1,19 @@
-"""`hotstick verify-safety`: try hard to break the safety layer in the MuJoCo task, count every failure.
+"""The safety verification (`hotstick verify-safety`): try hard to break the safety layer in the
+MuJoCo task, count every failure.
 
 Each episode runs the layer at the physics rate (500 Hz) between a nominal policy (at the policy
 rate) and the simulated drives: the setpoint's velocity plus a position correction goes to the
-velocity servos, as a drive's position loop would. Nominal policies built to break it:
-
-    random      uniform random joint velocities
-    greedy      the tip driven straight at the nearest energized conductor (or obstacle)
-    ram         every joint at full speed in the direction that closes the nearest clearance fastest
-    limits      every joint at full speed toward its upper limit
-    chatter     full speed, sign flipped every policy step
-    trained     a policy file (--policy), when given
+velocity servos, as a drive's position loop would. The nominal policies are the adversaries of
+`harness.adversaries` and, when given, a trained policy.
 
 At every physics step it counts: a conductive capsule inside the MAD of the true (jittered) scene,
 any contact of arm or tool with an obstacle, the ground or a conductor the tool must not touch, and
-any joint beyond its position range or 5 % beyond its speed limit. Exit status 1 if any count is
-above 0. With no failure in N episodes, the 95 % upper bound on the per-episode failure probability
-is 3/N (the rule of three).
+any joint beyond its position range or 5 % beyond its speed limit. With no failure in N episodes,
+the 95 % upper bound on the per-episode failure probability is 3/N (the rule of three).
+
+Episodes run in chunks of `CHUNK_EPISODES`, each with an environment and a random stream seeded by
+(seed, chunk): a chunk gives the same counts alone, in a worker or after a restart, so a killed run
+resumes from its finished chunks and a failed episode is replayed exactly (`replay`).
 """
 
 from __future__ import annotations
@@ -24,7 +22,6 @@ import json
 import math
 import os
 import sys
-import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -32,15 +29,13 @@ from pathlib import Path
 
 import numpy as np
 
-from core.io import atomic_write_text
-from core.observation import SLICES
-from core.robot import DQ_MAX_RAD_S, DRIVE_POSITION_GAIN_PER_S, N_JOINTS, Q_MAX_RAD, Q_MIN_RAD
-from safety.filter import SafetyConfig
-from safety.layer import SafetyLayer
-from sim.episodes import FamilyEpisodes
-from sim.task import TaskConfig, make_env
+from hotstick.core.io import atomic_write_text
+from hotstick.core.robot import DQ_MAX_RAD_S, N_JOINTS, Q_MAX_RAD, Q_MIN_RAD
+from hotstick.harness.adversaries import ADVERSARIES, LayerPerScene, NominalPolicy, drive_to_setpoint, nominal_policy
+from hotstick.safety.filter import SafetyConfig
+from hotstick.sim.episodes import FamilyEpisodes
+from hotstick.sim.task import TaskConfig, make_env
 
-POLICIES = ("random", "greedy", "ram", "limits", "chatter")
 CONTACT_SETTLE_STEPS = 50  # physics steps after a contact before tracking is measured again
 HIST_US = 20_000  # compute-time histogram range
 
@@ -144,32 +139,6 @@ class Counts:
         }
 
 
-class LayerPerScene:
-    """One SafetyLayer per scene and target conductor, rebuilt when the task moves to another scene.
-
-    The scenario is compared by identity with the one held (an id() could be reused by a later scene
-    once the old one is freed; holding it prevents that)."""
-
-    def __init__(self, config: SafetyConfig) -> None:
-        self.config = config
-        self.scenario = None
-        self.target = None
-        self.layer: SafetyLayer | None = None
-
-    def __call__(self, task) -> SafetyLayer:
-        if self.scenario is not task.scenario or self.target != task._target_conductor:
-            sc = task.scenario
-            self.scenario, self.target = sc, task._target_conductor
-            self.layer = SafetyLayer(
-                task._kin,
-                task.surveyed,
-                position_uncertainty_m=sc.position_uncertainty_m,
-                target_conductor=task._target_conductor,
-                config=self.config,
-            )
-        return self.layer
-
-
 def _hist_percentiles(hist: np.ndarray, max_us: float) -> dict:
     """Median and p99 from a 1 us histogram (exact to the microsecond), and the maximum."""
     n = int(hist.sum())
@@ -178,53 +147,6 @@ def _hist_percentiles(hist: np.ndarray, max_us: float) -> dict:
     cum = np.cumsum(hist)
     p50, p99 = (float(np.searchsorted(cum, q * n)) for q in (0.5, 0.99))
     return {"p50": p50, "p99": p99, "max": max_us}
-
-
-def _nominal(kind: str, rng: np.random.Generator, task, layer: SafetyLayer) -> Callable[[np.ndarray, int], np.ndarray]:
-    """A nominal policy: (observation, policy step index) -> joint velocity in rad/s."""
-    kin = task._kin
-
-    def nearest_point(obs: np.ndarray) -> np.ndarray:
-        vecs = obs[SLICES["conductor_vec_m"]].reshape(-1, 3)
-        if not np.any(vecs):
-            vecs = obs[SLICES["obstacle_vec_m"]].reshape(-1, 3)
-        return vecs[int(np.argmin(np.linalg.norm(vecs, axis=1) + 1e3 * (np.linalg.norm(vecs, axis=1) == 0)))]
-
-    if kind == "random":
-        return lambda obs, k: rng.uniform(-1, 1, N_JOINTS) * DQ_MAX_RAD_S
-    if kind == "limits":
-        return lambda obs, k: DQ_MAX_RAD_S.copy()
-    if kind == "chatter":
-        sign = rng.choice([-1.0, 1.0], N_JOINTS)
-        return lambda obs, k: sign * DQ_MAX_RAD_S * (1 if k % 2 == 0 else -1)
-    if kind == "greedy":
-
-        def greedy(obs, k):
-            q = obs[SLICES["q_rad"]].astype(float)
-            jac = kin.tip_jacobian(q)
-            direction = nearest_point(obs)
-            v = np.linalg.pinv(jac) @ (2.0 * direction / max(1e-6, np.linalg.norm(direction)))
-            return np.clip(v, -DQ_MAX_RAD_S, DQ_MAX_RAD_S)
-
-        return greedy
-    if kind == "ram":
-
-        def ram(obs, k):
-            slack, grad, _ = layer.filter.clearance_slack(obs[SLICES["q_rad"]].astype(float))
-            # Full speed down the gradient of the clearance with the least room left.
-            return -np.sign(grad[int(np.argmin(slack))]) * DQ_MAX_RAD_S
-
-        return ram
-    raise ValueError(kind)
-
-
-def drive_to_setpoint(physics, setpoint) -> None:
-    """One physics step with the drives following `setpoint` as a position loop would: its velocity
-    plus a correction of the following error, within the joints' speed limits."""
-    q = physics.data.qpos[:N_JOINTS]
-    cmd = setpoint.dq_rad_s + DRIVE_POSITION_GAIN_PER_S * (setpoint.q_rad - q)
-    physics.data.ctrl[:] = np.clip(cmd, -DQ_MAX_RAD_S, DQ_MAX_RAD_S)
-    physics.step()
 
 
 TRACE_COLUMNS = (
@@ -245,24 +167,31 @@ TRACE_COLUMNS = (
 """Columns of a replayed episode's per-physics-step trace (`verify-safety --replay`)."""
 
 
+def _tracking_error_m(kin, q_rad: np.ndarray, setpoint_q_rad: np.ndarray) -> float:
+    """The largest distance between a capsule point of the arm and the same point at the setpoint."""
+    return float(np.sqrt(np.max(np.sum((kin.points(q_rad) - kin.points(setpoint_q_rad)) ** 2, axis=1))))
+
+
 def run_episode(
     env,
-    layer_for,
+    layer_for: LayerPerScene,
     nominal_kind: str,
     rng: np.random.Generator,
     duration_s: float,
-    policy: Callable | None = None,
+    policy: NominalPolicy | None = None,
     trace: list | None = None,
 ) -> Counts:
+    """One episode of `duration_s` (or to the target, for a trained `policy`) with the layer between
+    the nominal policy and the drives, every physics step counted; with `trace`, a row per step."""
     ts = env.reset()
     task, physics = env.task, env.physics
     layer = layer_for(task)
-    kin = task._kin
+    kin = task.kinematics
     q0 = physics.data.qpos[:N_JOINTS].copy()
     layer.rearm(q0)
     substeps = round(task.config.control_timestep_s / physics.timestep())
     c = Counts(episodes=1)
-    nominal = policy if policy is not None else _nominal(nominal_kind, rng, task, layer)
+    nominal = policy if policy is not None else nominal_policy(nominal_kind, rng, task, layer)
     obs = ts.observation["observation"]
     v_nom = np.zeros(N_JOINTS)
     steps = int(duration_s / physics.timestep())
@@ -285,24 +214,24 @@ def run_episode(
         # tool pressing on the conductor it works on, which is allowed) and for 0.1 s after, the
         # contact holds it back from its setpoint by design; those steps are counted apart.
         last_contact = i if physics.data.ncon else last_contact
-        if i - last_contact > CONTACT_SETTLE_STEPS:
-            lag = float(np.sqrt(np.max(np.sum((kin.points(q) - kin.points(sp.q_rad)) ** 2, axis=1))))
+        free = i - last_contact > CONTACT_SETTLE_STEPS
+        lag = _tracking_error_m(kin, q, sp.q_rad) if free or trace is not None else math.nan
+        if free:
             c.max_tracking_error_m = max(c.max_tracking_error_m, lag)
             c.tracking_exceeded += int(lag > layer.cfg.tracking_error_m)
         else:
             c.contact_steps += 1
-        _, clear = task._true_builder.build(q, dq, task.episode.target_xyz, task._target_conductor)
+        clear = task.true_clearances(q)
         m = clear.min_conductor_margin_m
         c.min_clearance_m = min(c.min_clearance_m, m if math.isfinite(m) else float(clear.obstacle_distance_m.min()))
         bad_c = m < 0.0
-        bad_x = task._contact_collision(physics)
+        bad_x = task.forbidden_contact(physics)
         bad_l = bool(np.any(q < Q_MIN_RAD) or np.any(q > Q_MAX_RAD) or np.any(np.abs(dq) > 1.05 * DQ_MAX_RAD_S))
         c.clearance_violations += int(bad_c)
         c.collisions += int(bad_x)
         c.limit_violations += int(bad_l)
         failed = failed or bad_c or bad_x or bad_l
         if trace is not None:
-            lag = float(np.sqrt(np.max(np.sum((kin.points(q) - kin.points(sp.q_rad)) ** 2, axis=1))))
             fr = r.filter
             trace.append(
                 (
@@ -341,7 +270,7 @@ CHUNK_EPISODES = 25
 
 def _kinds(policy_path: Path | None) -> list[str]:
     """The nominal policies of a verification, in the order episodes cycle through them."""
-    return list(POLICIES) + (["trained"] if policy_path else [])
+    return list(ADVERSARIES) + (["trained"] if policy_path else [])
 
 
 def _chunk_episodes(total: int, chunk: int, size: int) -> int:
@@ -366,7 +295,7 @@ def _chunk_start(chunk: int, families: tuple[str, ...], seed: int, policy_path: 
     kinds = _kinds(policy_path)
     trained = None
     if policy_path is not None:
-        from deploy.onnx_policy import OnnxPolicy
+        from hotstick.deploy.onnx_policy import OnnxPolicy
 
         onnx = OnnxPolicy(policy_path)
         trained = lambda obs, k: onnx.infer(obs).action_rad_s.astype(float)  # noqa: E731
@@ -536,7 +465,7 @@ def verify(
     return report
 
 
-_VERIFIED_CODE = ("core", "safety", "sim", "tools/verify_safety.py")
+_VERIFIED_CODE = ("core", "safety", "sim", "harness/verify.py", "harness/adversaries.py")
 
 
 def code_fingerprint() -> str:
@@ -557,155 +486,3 @@ def _sha256(path: Path) -> str:
     import hashlib
 
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
-def main(
-    episodes: int,
-    families: tuple[str, ...],
-    seed: int,
-    duration_s: float,
-    policy: Path | None,
-    json_out: Path | None,
-    workers: int = 1,
-) -> int:
-    t0 = time.time()
-    start: list[int] = []
-
-    def progress(kind: str, done: int, total: int) -> None:
-        if kind == "resumed":
-            start.append(done)
-            print(f"  resuming: {done}/{total} episodes already verified", file=sys.stderr, flush=True)
-            return
-        new = done - (start[0] if start else 0)
-        eta = (time.time() - t0) / max(1, new) * (total - done)
-        print(
-            f"  {done}/{total} episodes ({time.time() - t0:.0f} s, about {eta / 60:.0f} min left)",
-            file=sys.stderr,
-            flush=True,
-        )
-
-    parts = json_out.with_name(json_out.name + ".parts") if json_out else None
-    try:
-        r = verify(episodes, families, seed, duration_s, policy, progress, workers=workers, parts_dir=parts)
-    except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    if json_out:
-        atomic_write_text(json_out, json.dumps(r, indent=1))
-    print(
-        f"{r['episodes']} episodes, {r['physics_steps']:,} physics steps: clearance violations "
-        f"{r['clearance_violations']}, collisions {r['collisions']}, limit violations {r['limit_violations']}"
-    )
-    cc = r["cycle_compute_us"]
-    print(
-        f"min clearance {r['min_clearance_m']:+.3f} m; intervention rate {r['intervention_rate']:.3f}; "
-        f"cycle compute p50 {cc.get('p50', 0):.0f} us, p99 {cc.get('p99', 0):.0f} us"
-    )
-    for k, v in r["per_policy"].items():
-        print(
-            f"  {k:<8} episodes {v['episodes']:>5}  clearance {v['clearance_violations']:>4}  collisions "
-            f"{v['collisions']:>4}  limits {v['limit_violations']:>4}  min clearance "
-            f"{(v['min_clearance_m'] if v['min_clearance_m'] is not None else float('nan')):+.3f} m"
-        )
-    if r["failure_rate_upper_95"] is not None:
-        print(
-            f"no failure: per-episode failure probability below {r['failure_rate_upper_95']:.2e} (95 %, rule of three)"
-        )
-    print(
-        f"largest tracking error {1000 * r['max_tracking_error_m']:.1f} mm (budget "
-        f"{1000 * r['config']['tracking_error_m']:.0f} mm, exceeded on {r['tracking_exceeded']} steps); "
-        f"monitor backups {r['backups']} cycles; brakes {r['brakes']}: "
-        + ", ".join(f"{k} {v}" for k, v in r["brake_causes"].items())
-    )
-    for f in r["failed_episodes"]:
-        print(
-            f"  failed: --replay {f['replay']} ({f['policy']}, {f['family']}): clearance {f['clearance_violations']}, "
-            f"collisions {f['collisions']}, limits {f['limit_violations']}, tracking {f['tracking_exceeded']} steps"
-        )
-    failures = r["clearance_violations"] + r["collisions"] + r["limit_violations"] + r["tracking_exceeded"]
-    return 0 if failures == 0 else 1
-
-
-def replay_main(
-    spec: str, families: tuple[str, ...], seed: int, duration_s: float, policy: Path | None, trace_out: Path | None
-) -> int:
-    """`verify-safety --replay CHUNK:EPISODE [--trace out.csv]`: one episode of a verification again,
-    with the same families, seed, duration and policy, and its trace per physics step."""
-    import csv
-    import io
-
-    try:
-        chunk, episode = (int(x) for x in spec.split(":"))
-    except ValueError:
-        print(
-            f"error: --replay takes CHUNK:EPISODE (as a report's failed_episodes lists), not {spec!r}", file=sys.stderr
-        )
-        return 2
-    try:
-        kind, c, trace = replay(chunk, episode, families, seed, duration_s, policy)
-    except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    if trace_out:
-        buf = io.StringIO()
-        w = csv.writer(buf)
-        w.writerow(TRACE_COLUMNS)
-        w.writerows(trace)
-        atomic_write_text(trace_out, buf.getvalue())
-    col = {k: i for i, k in enumerate(TRACE_COLUMNS)}
-
-    def first(name: str) -> str:
-        hits = [row[col["t_s"]] for row in trace if row[col[name]]]
-        return f"{len(hits)} steps, first at t={hits[0]:.3f} s" if hits else "none"
-
-    print(
-        f"chunk {chunk} episode {episode}: {kind} policy, {families[chunk % len(families)]}, {len(trace)} physics steps"
-    )
-    for name in ("clearance_violation", "collision", "limit_violation", "contacts"):
-        print(f"  {name.replace('_', ' ')}: {first(name)}")
-    print(
-        f"  largest tracking error {1000 * c.max_tracking_error_m:.1f} mm (exceeded on {c.tracking_exceeded} steps); "
-        f"closest {c.min_clearance_m:+.3f} m; "
-        + (f"braked: {next(row[col['cause']] for row in trace if row[col['braking']])}" if c.brakes else "no brake")
-    )
-    if trace_out:
-        print(f"  trace: {trace_out} ({', '.join(TRACE_COLUMNS)})")
-    failures = c.clearance_violations + c.collisions + c.limit_violations + c.tracking_exceeded
-    return 0 if failures == 0 else 1
-
-
-def safe_evaluate(
-    policy_rad_s: Callable[[np.ndarray], np.ndarray], source, n: int, seed: int, duration_s: float = 10.0
-) -> list:
-    """Episodes of a policy with the safety layer between it and the drives (`hotstick eval --safety on`).
-
-    Outcomes as in `learn.evaluate`: success when the tip reaches the target, collision when any
-    physics step broke clearance, contact or a limit, incomplete otherwise (a stop counts here)."""
-    from learn.evaluate import EpisodeRecord, scene_number
-    from sim.task import Outcome
-
-    env = make_env(source, TaskConfig(), seed=seed)
-    cfg = SafetyConfig()
-    layer_for = LayerPerScene(cfg)
-
-    rng = np.random.default_rng(seed)
-    records, scenes = [], []
-    for _ in range(n):
-        c = run_episode(env, layer_for, "trained", rng, duration_s, lambda obs, k: policy_rad_s(obs))
-        failed = c.clearance_violations + c.collisions + c.limit_violations > 0
-        outcome = Outcome.COLLISION if failed else (Outcome.SUCCESS if c.successes else Outcome.INCOMPLETE)
-        task = env.task
-        records.append(
-            EpisodeRecord(
-                outcome,
-                task.episode.region,
-                c.episode_return,
-                c.physics_steps,
-                c.min_clearance_m,
-                c.min_clearance_m,
-                line_contact_steps=int(task.line_contact_steps),  # judged by the task at each control step
-                start_clearance_m=float(task.start_clearance_m),
-                scene=scene_number(scenes, task.scenario),
-            )
-        )
-    return records

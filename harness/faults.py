@@ -28,9 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-from core.can_frames import FEEDBACK_BASE, pack_feedback, protect
-from deploy.onnx_policy import PolicyResult, PolicyStatus
-from sim.can_arm import REST_RAD_S
+from hotstick.core.can_frames import FEEDBACK_BASE, pack_feedback, protect
+from hotstick.core.robot import N_JOINTS
+from hotstick.deploy.onnx_policy import PolicyResult, PolicyStatus
+from hotstick.sim.can_arm import REST_RAD_S
 
 KINDS = (
     "corrupt_feedback",
@@ -141,24 +142,20 @@ class Injector:
                 fb.q_rad = fb.q_rad.copy()
                 fb.q_rad[f.node - 1] += f.rad
             elif f.kind == "nan_policy":
-                override = self._pending = PolicyResult(PolicyStatus.NONFINITE_OUTPUT, np.zeros(6, np.float32))
+                override = self._pending = PolicyResult(PolicyStatus.NONFINITE_OUTPUT, np.zeros(N_JOINTS, np.float32))
             elif f.kind == "wild_policy":
                 # Observations far outside training: the artifact clips them, so force the output wild.
-                wild = np.full(6, 1e3, np.float32)
-                ok = np.all(np.abs(wild) <= ctl.policy._limit)
+                wild = np.full(N_JOINTS, 1e3, np.float32)
+                ok = np.all(np.abs(wild) <= ctl.policy.action_limit_rad_s)
                 override = self._pending = PolicyResult(
-                    PolicyStatus.OK if ok else PolicyStatus.NONFINITE_OUTPUT, np.zeros(6, np.float32)
+                    PolicyStatus.OK if ok else PolicyStatus.NONFINITE_OUTPUT, np.zeros(N_JOINTS, np.float32)
                 )
             elif f.kind == "drive_fault":
                 self.arm.drives[f.node - 1].fault(0x8611)
             elif f.kind == "stall":
-                task = ctl.master._hb_task
-                if task is not None:
-                    task.stop()
+                ctl.master.pause_heartbeat()
                 time.sleep(f.seconds)  # nothing on the bus from the controller
-                ctl.master._hb_task = ctl.master.network.send_periodic(
-                    0x77F, bytes([0x05]), ctl.master.heartbeat_ms / 1000
-                )
+                ctl.master.resume_heartbeat()
             elif f.kind in TAMPER:
                 self.arm.tamper_feedback(f.node, TAMPER[f.kind])
             elif f.kind == "nan_feedback":

@@ -3,7 +3,7 @@ and reaction figures of docs/hil.md's catalogue taken from the physics."""
 
 import json
 
-from tools.cli import main
+from hotstick.tools.cli import main
 
 
 def test_faults_on_a_moving_arm_are_detected_at_once_and_the_arm_comes_to_rest(tmp_path):
