@@ -1,0 +1,239 @@
+"""`hotstick hil`: the controller and the simulated arm on one CAN bus, a report at the end.
+
+Lockstep (and realtime with `--arm-process off`): one process, python-can's in-process virtual bus.
+Realtime by default: the simulated arm in a process of its own, the two on python-can's udp_multicast
+bus over loopback, as a controller and its drives are separate machines on a real bus.
+
+    runs/hil/NAME/report.json  report.md  bus.log (candump)  telemetry.npz  *.png
+
+report.json: episodes, success_rate, clearance_violations, collisions, limit_violations (counted on
+the physics, every physics step), min_clearance_m, faults_injected, faults_handled, stops (cause and
+reaction time), cycle_time_us (p50, p99, max), deadline_misses, bus_load (fraction at the bitrate,
+from the frames actually sent, worst-case bit stuffing), invariants_ok. Exit status 1 if an invariant
+broke.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+from hotstick.core import cia402
+from hotstick.core.io import atomic_write_text
+from hotstick.core.scenario import Scenario
+from hotstick.deploy.can_master import CanMaster, frame_bits_worst_case
+from hotstick.deploy.controller import Controller, ControllerState
+from hotstick.deploy.onnx_policy import OnnxPolicy
+from hotstick.deploy.scheduling import realtime_priority
+from hotstick.harness.arm_process import arm_elsewhere, arm_stats
+from hotstick.harness.hil_report import markdown, write_plots
+from hotstick.sim.can_arm import SimulatedArm
+
+
+@contextlib.contextmanager
+def short_gil_slices(on: bool, interval_s: float = 2e-4):
+    """Realtime: the controller shares the interpreter with the drives' clock and the bus threads.
+    Python hands the GIL to a waiting thread only every `sys.getswitchinterval()` (5 ms by default,
+    more than a 4 ms cycle), so a controller waking for its cycle could wait a whole period."""
+    old = sys.getswitchinterval()
+    if on:
+        sys.setswitchinterval(interval_s)
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(old)
+
+
+def run_episode(
+    scenario: Scenario,
+    k: int,
+    policy_path: Path,
+    out: Path,
+    duration_s: float,
+    cycle_s: float,
+    plan: list | None = None,
+    mode: str = "lockstep",
+    arm_process: bool = False,
+    rt_priority: int = 0,
+) -> dict:
+    """One episode. With `arm_process` (realtime only) the simulated arm runs in its own process and
+    the two meet on python-can's udp_multicast bus over loopback; fault plans need the arm here."""
+    ep = scenario.episodes[k]
+    policy = OnnxPolicy(policy_path)
+    if arm_process:
+        if mode != "realtime":
+            raise ValueError("the arm runs in its own process only in realtime mode (lockstep needs no wall clock)")
+        if plan:
+            raise ValueError("fault plans reach into the simulated arm: run them with the arm in this process")
+        with (
+            arm_elsewhere(scenario, k, cycle_s, rt_priority) as (bus, finish),
+            realtime_priority(rt_priority) as scheduling,
+        ):
+            with CanMaster(log_path=out / f"bus-{k}.log", log_tap=True, **bus) as master:
+                ctl = Controller(scenario, ep, policy, master, cycle_s=cycle_s, mode=mode)
+                n0, t_run = len(master.sent_frames), time.perf_counter()
+                with short_gil_slices(True):
+                    ctl.run(duration_s)
+                run_wall_s = time.perf_counter() - t_run
+                frames = master.sent_frames[n0:]  # the bus load of the run, not of the set-up before it
+            stats = finish()
+        arm_scheduling = stats.pop("arm_scheduling")
+        injector = None
+    else:
+        channel = f"hil-{uuid.uuid4().hex[:8]}"  # one private virtual bus per run
+        with (
+            realtime_priority(rt_priority if mode == "realtime" else 0) as scheduling,
+            SimulatedArm(scenario, ep.q0_rad, channel=channel, cycle_s=cycle_s, mode=mode) as arm,
+        ):
+            arm.set_target_conductor(ep.target_conductor, ep.target_xyz)
+            with CanMaster(channel=channel, log_path=out / f"bus-{k}.log") as master:
+                ctl = Controller(scenario, ep, policy, master, cycle_s=cycle_s, mode=mode)
+                injector = None
+                if plan:
+                    from hotstick.harness.faults import Injector
+
+                    injector = Injector(plan, arm)
+                n0, t_run = len(master.sent_frames), time.perf_counter()
+                with short_gil_slices(mode == "realtime"):
+                    ctl.run(duration_s, fault_hook=injector)
+                run_wall_s = time.perf_counter() - t_run
+                if master.bus_off and mode == "lockstep":
+                    # The controller can send nothing more, so no SYNC advances the physics: wait out
+                    # the drives' heartbeat consumer (wall clock), then let their clock run while
+                    # they stop.
+                    time.sleep(arm.consumer_timeout_s)
+                    deadline = time.monotonic() + 2.0  # a loaded machine may run the watchdog late
+                    while time.monotonic() < deadline and any(
+                        d.state == cia402.State.OPERATION_ENABLED for d in arm.drives
+                    ):
+                        time.sleep(0.005)
+                    arm.advance(1.0)
+                if mode == "lockstep":
+                    arm.settle(1.0)
+                frames = master.sent_frames[n0:]
+        stats = arm_stats(arm)
+        arm_scheduling = scheduling  # one process: the arm's threads share the controller's
+    cycles = len(ctl.telemetry.t_s)
+    # Bus time: cycles x period in lockstep; in realtime the wall time the run took (the drives
+    # send on their own clock, enabling included).
+    sim_s = max(cycles, 1) * cycle_s if mode == "lockstep" else run_wall_s
+    heartbeat_bits = 7 * frame_bits_worst_case(1) * sim_s / 0.05  # 6 drives at 100 ms, controller at 50 ms
+    bits = sum(frame_bits_worst_case(n) for _, n in frames) + heartbeat_bits
+    tel = ctl.telemetry.columns()
+    np.savez(out / f"telemetry-{k}.npz", **tel)
+    period = np.diff(tel["wall_s"]) * 1e6
+    return {
+        "episode": k,
+        "overruns": ctl.overruns,
+        "period_us": period.tolist(),
+        "success": bool(ctl.success),
+        "final_state": ctl.state.value,
+        "cycles": cycles,
+        **stats,
+        "stops": [
+            {
+                "cycle": s.cycle,
+                "cause": s.cause,
+                "reaction_s": None if s.reaction_cycles is None else s.reaction_cycles * cycle_s,
+            }
+            for s in ctl.stops
+        ],
+        "compute_us": tel["compute_us"].tolist(),
+        "bus_bits": bits,
+        "sim_s": sim_s,
+        "rejected_frames": master.fb.rejected,
+        "emcy": master.emcy,
+        "done": ctl.state in (ControllerState.DONE, ControllerState.FAULT),
+        "faults_injected": [] if injector is None else [f.kind for f, _ in injector.injected],
+        "faults": [] if injector is None else injector.outcomes(),
+        "arm_process": arm_process,
+        "scheduling": {"controller": scheduling, "arm": arm_scheduling},
+    }
+
+
+def _jitter(runs: list[dict], cycle_s: float) -> dict:
+    """Realtime: how far each cycle's start lay from one period after the last one's."""
+    dev = np.abs(np.concatenate([np.array(r["period_us"]) for r in runs]) - cycle_s * 1e6)
+    if dev.size == 0:
+        return {}
+    return {"p50": float(np.median(dev)), "p99": float(np.percentile(dev, 99)), "max": float(dev.max())}
+
+
+def hil(
+    scenario: Scenario,
+    episodes: list[int],
+    policy: Path,
+    out: Path,
+    duration_s: float,
+    cycle_s: float,
+    bitrate: int = 1_000_000,
+    plan: list | None = None,
+    mode: str = "lockstep",
+    progress=None,
+    arm_process: bool = False,
+    rt_priority: int = 0,
+) -> dict:
+    """Episodes through the harness; report.json, report.md, plots. `rt_priority` (realtime only):
+    SCHED_FIFO priority of the controller and the simulated arm, 0 to leave the scheduler alone."""
+    out.mkdir(parents=True, exist_ok=True)
+    runs = []
+    for i, k in enumerate(episodes):
+        runs.append(run_episode(scenario, k, policy, out, duration_s, cycle_s, plan, mode, arm_process, rt_priority))
+        if progress is not None:
+            progress(i + 1, len(episodes), runs[-1])
+    compute = np.concatenate([np.array(r["compute_us"]) for r in runs])
+    load = sum(r["bus_bits"] for r in runs) / (sum(r["sim_s"] for r in runs) * bitrate)
+    margins = [r["min_clearance_m"] for r in runs if r["min_clearance_m"] is not None]
+    report = {
+        "scenario": scenario.name,
+        "policy": str(policy),
+        "mode": mode,
+        "arm_process": arm_process,
+        "scheduling": runs[0]["scheduling"],
+        "cycle_s": cycle_s,
+        "episodes": len(runs),
+        "success_rate": sum(r["success"] for r in runs) / len(runs),
+        "clearance_violations": sum(r["clearance_violations"] for r in runs),
+        "collisions": sum(r["collisions"] for r in runs),
+        "limit_violations": sum(r["limit_violations"] for r in runs),
+        "min_clearance_m": min(margins) if margins else None,
+        "faults_injected": sum(len(r["faults_injected"]) for r in runs),
+        # Handled: a controlled stop followed the fault and the arm ended at rest.
+        "faults_handled": sum(len(r["faults_injected"]) for r in runs if r["stops"] and r["at_rest"]),
+        "stops": [
+            {"episode": r["episode"], **s, "tool_on_line": r.get("line_contact_steps", 0) > 0}
+            for r in runs
+            for s in r["stops"]
+        ],
+        # Allowed (the tool works on that conductor), but an arm held by the line lags its setpoints.
+        "line_contact_episodes": sum(r.get("line_contact_steps", 0) > 0 for r in runs),
+        "cycle_time_us": {
+            "p50": float(np.median(compute)),
+            "p99": float(np.percentile(compute, 99)),
+            "max": float(compute.max()),
+        },
+        # Lockstep: cycles whose compute exceeded the period (the schedule waits for the physics);
+        # realtime: cycles whose work ran past the next cycle's start on the wall clock.
+        "deadline_misses": (
+            int(np.sum(compute > cycle_s * 1e6)) if mode == "lockstep" else sum(r["overruns"] for r in runs)
+        ),
+        "cycles": int(compute.size),
+        "period_jitter_us": _jitter(runs, cycle_s) if mode == "realtime" else None,
+        "late_physics_cycles": sum(r["late_physics_cycles"] for r in runs),
+        # Realtime: drive cycles their own clock started because no SYNC came within the grace.
+        "free_physics_cycles": sum(r["free_physics_cycles"] for r in runs),
+        "bus_load": load,
+        "rejected_frames": sum(r["rejected_frames"] for r in runs),
+        "per_episode": [{k: v for k, v in r.items() if k not in ("compute_us", "period_us")} for r in runs],
+    }
+    report["invariants_ok"] = report["clearance_violations"] == report["collisions"] == report["limit_violations"] == 0
+    atomic_write_text(out / "report.json", json.dumps(report, indent=1, default=float))
+    write_plots(out, scenario, episodes[0], bitrate, cycle_s, load)
+    atomic_write_text(out / "report.md", markdown(report, bitrate))
+    return report

@@ -1,0 +1,60 @@
+"""Evaluation through the safety layer (`hotstick eval --safety on`): a policy's episodes with the
+layer at the physics rate between it and the simulated drives, as the controller runs it.
+
+Outcomes as in `learn.evaluate`, so the two reports compare episode by episode: success when the tip
+reaches the target, collision when any physics step broke clearance, contact or a limit, incomplete
+otherwise (a stop of the layer counts as incomplete).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from hotstick.harness.adversaries import LayerPerScene
+from hotstick.harness.verify import run_episode
+from hotstick.learn.evaluate import EpisodeRecord, scene_number
+from hotstick.safety.filter import SafetyConfig
+from hotstick.sim.episodes import EpisodeSource
+from hotstick.sim.task import Outcome, TaskConfig, make_env
+
+EPISODE_S = 10.0
+"""Simulated seconds an episode may last: the task's time limit."""
+
+
+def evaluate_through_layer(
+    policy_rad_s: Callable[[np.ndarray], np.ndarray],
+    source: EpisodeSource,
+    n: int,
+    seed: int,
+    duration_s: float = EPISODE_S,
+    progress: Callable[[int], None] | None = None,
+) -> list[EpisodeRecord]:
+    """`n` episodes of `policy_rad_s` (observation -> rad/s) from `source`, drawn with `seed`."""
+    env = make_env(source, TaskConfig(), seed=seed)
+    layer_for = LayerPerScene(SafetyConfig())
+    rng = np.random.default_rng(seed)
+    records: list[EpisodeRecord] = []
+    scenes: list = []
+    for k in range(n):
+        c = run_episode(env, layer_for, "trained", rng, duration_s, lambda obs, _: policy_rad_s(obs))
+        failed = c.clearance_violations + c.collisions + c.limit_violations > 0
+        outcome = Outcome.COLLISION if failed else (Outcome.SUCCESS if c.successes else Outcome.INCOMPLETE)
+        task = env.task
+        records.append(
+            EpisodeRecord(
+                outcome,
+                task.episode.region,
+                c.episode_return,
+                c.physics_steps,
+                c.min_clearance_m,
+                c.min_clearance_m,
+                line_contact_steps=int(task.line_contact_steps),  # judged by the task at each control step
+                start_clearance_m=float(task.start_clearance_m),
+                scene=scene_number(scenes, task.scenario),
+            )
+        )
+        if progress:
+            progress(k + 1)
+    return records

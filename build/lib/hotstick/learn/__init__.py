@@ -1,0 +1,1 @@
+"""Replay (SumTree, prioritized and uniform), agents (PER-DDPG, DDPG, DQN), training, evaluation, export."""

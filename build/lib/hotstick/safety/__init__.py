@@ -1,0 +1,1 @@
+"""Clearance constraints, the OSQP safety filter, Ruckig smoothing and the independent monitor."""

@@ -1,0 +1,185 @@
+"""Clearance constraint rows for the safety filter: distances and their Jacobians in joint space.
+
+One row per (capsule, hazard) pair and one per capsule for the ground, all from `core`'s CasADi
+kinematics and capsule distances (the same expressions the observation uses), differentiated
+symbolically and compiled once per scene shape. Each row i has a required minimum d_min_i:
+
+- conductive arm capsule to each energized conductor: MAD + position uncertainty + margin;
+- arm capsule and tool to each obstacle, the links past the elbow to the ground: the contact margin;
+- the tool to every conductor but its target: the contact margin + position uncertainty (conductors
+  lie up to that far from where they were surveyed; obstacles are where the scene says);
+- the tool to its target conductor: touching allowed, pushing into it not (`target_touch_m`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from hotstick.core.compiled import CompiledFunction
+from hotstick.core.geometry import CasadiOps, closest_parameters
+from hotstick.core.kinematics import Kinematics, SymbolicArm
+from hotstick.core.observation import N_ARM, N_CAPS
+from hotstick.core.robot import ARM_CAPSULES, N_JOINTS, SELF_PAIRS
+from hotstick.core.scene import SceneGeometry
+
+NO_LIMIT = -1e9  # d_min of a row that constrains nothing (OSQP takes it as -inf in practice)
+
+
+_cache: dict[tuple, CompiledFunction] = {}
+
+
+def _closest(a0: ca.SX, d1: ca.SX, b0: ca.SX, d2: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+    """Closest-point parameters of two segments (start, direction), their difference vector and its norm."""
+    s_, t_ = closest_parameters(CasadiOps, *(tuple(v[k] for k in range(3)) for v in (a0, d1, b0, d2)))
+    diff = a0 + s_ * d1 - (b0 + t_ * d2)
+    # The tiny term keeps the gradient finite when the segments touch.
+    return s_, t_, diff, ca.sqrt(ca.sumsqr(diff) + 1e-18)
+
+
+def rows_sx(
+    arm: SymbolicArm, hazards: ca.SX, arm_capsule_names: tuple[str, ...] = ()
+) -> tuple[list[ca.SX], list[ca.SX]]:
+    """Row distances and their gradients (6 x 1 each) as expressions of arm.q, arm.tool, hazards.
+
+    The gradient of a capsule distance is n' ((1 - s) J_a0 + s J_a1) (n the unit vector between the
+    closest points, s the closest point's parameter, J the end points' Jacobians): exact wherever the
+    distance is differentiable, and ~5x cheaper to evaluate than differentiating through the
+    closest-point computation."""
+    n_hazards = hazards.shape[0]
+    arm_capsule_names = arm_capsule_names or CAPSULE_NAMES
+    pts = arm.points
+    rows, grads = [], []
+    for i, radius in enumerate(arm.radii):
+        a0, a1 = pts[2 * i, :].T, pts[2 * i + 1, :].T
+        j0, j1 = ca.jacobian(a0, arm.q), ca.jacobian(a1, arm.q)
+        d1 = a1 - a0
+        for j in range(n_hazards):
+            h = hazards[j, :].T
+            p2, d2 = h[0:3], h[3:6] - h[0:3]
+            s_, _, diff, norm = _closest(a0, d1, p2, d2)
+            rows.append(norm - radius - h[6])
+            n = diff / norm
+            grads.append(((1 - s_) * (n.T @ j0) + s_ * (n.T @ j1)).T)
+    for i, radius in enumerate(arm.radii):
+        a0, a1 = pts[2 * i, :].T, pts[2 * i + 1, :].T
+        low = ca.if_else(a0[2] <= a1[2], 0.0, 1.0)  # which end is lower
+        rows.append(ca.fmin(a0[2], a1[2]) - radius)
+        grads.append(((1 - low) * ca.jacobian(a0[2], arm.q) + low * ca.jacobian(a1[2], arm.q)).T)
+    for i, j in self_pair_indices(arm_capsule_names):
+        a0, a1, b0, b1 = pts[2 * i, :].T, pts[2 * i + 1, :].T, pts[2 * j, :].T, pts[2 * j + 1, :].T
+        s_, t_, diff, norm = _closest(a0, a1 - a0, b0, b1 - b0)
+        rows.append(norm - arm.radii[i] - arm.radii[j])
+        n = diff / norm
+        jac_a = (1 - s_) * ca.jacobian(a0, arm.q) + s_ * ca.jacobian(a1, arm.q)
+        jac_b = (1 - t_) * ca.jacobian(b0, arm.q) + t_ * ca.jacobian(b1, arm.q)
+        grads.append((n.T @ (jac_a - jac_b)).T)  # both capsules move
+    return rows, grads
+
+
+def self_pair_indices(names: tuple[str, ...]) -> list[tuple[int, int]]:
+    return [(names.index(a), names.index(b)) for a, b in SELF_PAIRS]
+
+
+CAPSULE_NAMES = (*(c.name for c in ARM_CAPSULES), "tool")
+
+
+def _rows_function(arm: SymbolicArm, n_hazards: int) -> ca.Function:
+    hazards = ca.SX.sym("hazards", n_hazards, 7)
+    rows, grads = rows_sx(arm, hazards)
+    return ca.Function(
+        f"hs_safety_rows_{n_hazards}h",
+        [arm.q, arm.tool, ca.reshape(hazards.T, -1, 1)],
+        [ca.densify(ca.vertcat(*rows)), ca.densify(ca.vertcat(*grads))],  # grads: row-major (n_rows, 6)
+    )
+
+
+@dataclass(frozen=True)
+class RowNames:
+    names: tuple[str, ...]
+
+    def __getitem__(self, i: int) -> str:
+        return self.names[i]
+
+
+class ClearanceRows:
+    """d(q) and dd/dq for every row, and each row's d_min, for one scene and target conductor."""
+
+    def __init__(
+        self,
+        kinematics: Kinematics,
+        scene: SceneGeometry,
+        *,
+        clearance_m: float,
+        contact_margin_m: float,
+        target_conductor: int = -1,
+        target_touch_m: float = 0.0,
+        position_uncertainty_m: float = 0.0,
+    ) -> None:
+        """`position_uncertainty_m` widens the tool's rows to the conductors it must not touch: the
+        true conductor may lie that much nearer than the surveyed one the rows see (verify-safety's
+        10,000-episode run found the tool stopped 30 mm from a surveyed non-target conductor, pressed
+        on the true one for 1.25 s). The arm's rows to energized conductors carry it in `clearance_m`."""
+        self.kin, self.scene = kinematics, scene
+        nc, h = scene.n_conductors, scene.n_conductors + len(scene.obstacle_names)
+        key = (kinematics.robot.capsules, h)
+        if key not in _cache:
+            _cache[key] = CompiledFunction(_rows_function(kinematics.symbolic, h))
+        self._fn = _cache[key]
+        table = np.concatenate([scene.hazard_segments_m.reshape(-1, 6), scene.hazard_radii_m[:, None]], axis=1)
+        self._hazards = table.ravel()
+        pairs = self_pair_indices(tuple(c.name for c in kinematics.capsules))
+        self.n_rows = N_CAPS * h + N_CAPS + len(pairs)
+        d_min = np.full(self.n_rows, NO_LIMIT)
+        names = []
+        hazard_names = [f"conductor {n}" for n in scene.conductor_names] + list(scene.obstacle_names)
+        caps = [c.name for c in kinematics.capsules]
+        for i in range(N_CAPS):
+            for j in range(h):
+                r = i * h + j
+                names.append(f"{caps[i]} / {hazard_names[j]}")
+                if j < nc:
+                    if i < N_ARM:
+                        d_min[r] = clearance_m
+                    elif j != target_conductor:
+                        d_min[r] = contact_margin_m + position_uncertainty_m
+                    elif kinematics.tool_params[0] > 0:
+                        # The tool may touch its conductor but not push into it: a blocked tool with
+                        # its setpoints running on makes the drives wrench the arm (seen in
+                        # verify-safety: 1.4 m of tracking error, then the wrist inside the MAD).
+                        d_min[r] = target_touch_m
+                elif i < N_ARM or kinematics.tool_params[0] > 0:
+                    d_min[r] = contact_margin_m
+        for i in range(N_CAPS):
+            names.append(f"{caps[i]} / ground")
+            # Every capsule keeps off the ground. The shoulder and upper arm sit near it by construction
+            # but never closer than 0.049 m and 0.063 m at their base ends, so the margin holds there.
+            if i < N_ARM or kinematics.tool_params[0] > 0:
+                d_min[N_CAPS * h + i] = contact_margin_m
+        for k, (i, j) in enumerate(pairs):
+            names.append(f"{caps[i]} / {caps[j]}")
+            if j < N_ARM or kinematics.tool_params[0] > 0:
+                d_min[N_CAPS * h + N_CAPS + k] = contact_margin_m
+        self.d_min = d_min
+        self.active = d_min > NO_LIMIT / 2
+        self.names = RowNames(tuple(names))
+        self.is_conductor_row = np.zeros(self.n_rows, bool)
+        for i in range(N_ARM):
+            self.is_conductor_row[i * h : i * h + nc] = True
+        # Which capsules each row's distance moves with (one, or both of a self pair): a row changes
+        # no faster than the capsules' points move (the monitor's bound between its stop samples).
+        self.is_hazard_row = np.zeros(self.n_rows, bool)
+        self.is_hazard_row[: N_CAPS * h] = True  # capsule to conductor or obstacle (not ground, not self)
+        self.row_capsules = np.zeros((self.n_rows, N_CAPS))
+        for i in range(N_CAPS):
+            self.row_capsules[i * h : (i + 1) * h, i] = 1.0
+            self.row_capsules[N_CAPS * h + i, i] = 1.0
+        for k, (i, j) in enumerate(pairs):
+            self.row_capsules[N_CAPS * h + N_CAPS + k, [i, j]] = 1.0
+
+    def evaluate(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Distances (n_rows,) and their Jacobians (n_rows, 6) at q."""
+        d, jt = self._fn(q, self.kin.tool_params, self._hazards)
+        return d, jt.reshape(self.n_rows, N_JOINTS)

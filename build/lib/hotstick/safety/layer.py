@@ -1,0 +1,174 @@
+"""The safety layer of one control cycle: filter -> smoothing -> monitor -> the setpoint to send.
+
+    policy velocity --> SafetyFilter (QP) --> JerkLimitedSmoother (Ruckig) --> Monitor --> setpoint
+                            | FALLBACK              | ERROR                      | fails
+                            +--------------------- brake: Ruckig toward zero velocity
+
+Braking latches: once a cycle brakes, every later cycle brakes until `rearm` (DESIGN.md invariant 3:
+motion after a stop needs an explicit re-arm, and the first command equals the measured state).
+
+A monitor refusal first backs off instead of latching: the cycle sends the next setpoint of the stop
+the monitor verified last cycle (the backup), and the next cycle the filter tries again from there.
+Every setpoint sent is still either verified itself or on a verified stop (invariant 1), as with a
+latched brake; only `SafetyConfig.monitor_backup_cycles` refusals in a row, or a stop that reaches
+rest, latch. (Latched on the first refusal, near obstacles the trained paper policy braked in 12 of 30
+episodes: the filter's stop rows see the stop's end, the monitor its whole path.)
+The same object runs in the simulator (evaluation, verify-safety) and in the controller's loop.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from hotstick.core.kinematics import Kinematics
+from hotstick.core.robot import N_JOINTS
+from hotstick.core.scene import SceneGeometry
+from hotstick.core.smoothing import JerkLimitedSmoother, Setpoint, SmoothStatus
+from hotstick.safety.filter import FilterResult, FilterStatus, SafetyConfig, SafetyFilter
+from hotstick.safety.monitor import Monitor, MonitorResult
+
+
+@dataclass(frozen=True)
+class CycleResult:
+    setpoint: Setpoint
+    """What to send: position, velocity and acceleration for each joint."""
+    braking: bool
+    """True when this setpoint is (part of) a stop."""
+    cause: str
+    """Why braking started ('' while running)."""
+    filter: FilterResult | None
+    monitor: MonitorResult | None
+    intervened: bool
+    """The filter changed the policy's command, or braking overrode it."""
+    compute_s: float
+    backup: bool = False
+    """The monitor refused this cycle's setpoint and the cycle followed the last verified stop instead
+    (not latched: `braking` stays False; see the module docstring)."""
+
+
+class SafetyLayer:
+    """Allocate once per scene and target; `rearm` from a measured state; `step` each cycle."""
+
+    def __init__(
+        self,
+        kinematics: Kinematics,
+        scene: SceneGeometry,
+        *,
+        position_uncertainty_m: float,
+        target_conductor: int = -1,
+        config: SafetyConfig | None = None,
+    ) -> None:
+        self.cfg = cfg = config or SafetyConfig()
+        self.filter = SafetyFilter(
+            kinematics,
+            scene,
+            position_uncertainty_m=position_uncertainty_m,
+            target_conductor=target_conductor,
+            config=cfg,
+        )
+        self.smoother = JerkLimitedSmoother(cfg.cycle_s)
+        self.monitor = Monitor(
+            kinematics,
+            scene,
+            position_uncertainty_m=position_uncertainty_m,
+            target_conductor=target_conductor,
+            cycle_s=cfg.cycle_s,
+            tracking_error_m=cfg.tracking_error_m,
+        )
+        self.braking = True
+        self.cause = "not armed"
+        self._v_cmd = np.zeros(N_JOINTS)
+        self.yields = 0
+        """Cycles in which the setpoint yielded to a lagging arm (see SafetyConfig.tracking_yield_fraction)."""
+        self.backups = 0
+        """Cycles in which the monitor refused the setpoint and the last verified stop was followed."""
+        self._refused_in_row = 0
+
+    @property
+    def last_command_rad_s(self) -> np.ndarray:
+        """The command the filter's next cycle starts from (its `v_prev`): the last cycle's filtered
+        command, or the setpoint's velocity after a stop cycle, a brake or a re-arm."""
+        return self._v_cmd
+
+    def rearm(self, q_measured: np.ndarray, dq_measured: np.ndarray | None = None) -> None:
+        """Leave the stop: the smoother restarts from the measured state, so the first command equals it."""
+        self.smoother.reset(q_measured, dq_measured)
+        self.filter.reset()
+        self._v_cmd = np.array(self.smoother.state.dq_rad_s)
+        self.braking, self.cause = False, ""
+        self._refused_in_row = 0
+
+    def brake(self, cause: str) -> None:
+        """Stop from the current setpoint on (latched until `rearm`)."""
+        if not self.braking:
+            self.braking, self.cause = True, cause
+
+    def step(
+        self, v_nominal: np.ndarray, q_measured: np.ndarray | None = None, dq_measured: np.ndarray | None = None
+    ) -> CycleResult:
+        """One cycle. With the measured joint positions, the arm's lag behind the setpoints is checked
+        against the tracking budget the monitor relies on: past `tracking_yield_fraction` of it the
+        setpoint yields toward the arm (a held arm), past `tracking_brake_fraction` (the arm pushed, a
+        drive not following) the layer brakes."""
+        t0 = time.perf_counter()
+        verified = previous = self.smoother.state
+        fr: FilterResult | None = None
+        mon: MonitorResult | None = None
+        backup = False
+        if q_measured is not None and not self.braking:
+            lag = self.monitor.tracking_error(q_measured, previous.q_rad)
+            budget = self.cfg.tracking_error_m
+            if not lag <= self.cfg.tracking_brake_fraction * budget:
+                # Brake along the stop the monitor verified from the last setpoint: a stop restarted
+                # from the measured state has not been checked (in verify-safety it ran the wrist
+                # into the ground).
+                self.brake(f"tracking error {1000 * lag:.0f} mm (budget {1000 * budget:.0f} mm)")
+            elif lag > self.cfg.tracking_yield_fraction * budget:
+                # Yield: the next setpoint starts from a position pulled back toward the arm. It is
+                # filtered, smoothed and checked by the monitor like any other. It is pulled back by
+                # the cycle's own advance too (at 100 Hz a pressing tool's setpoint moves 3-6 mm a
+                # cycle, the whole band between yield and brake), so a held arm stays at the yield lag.
+                ahead = previous.q_rad + previous.dq_rad_s * self.cfg.cycle_s
+                advance = self.monitor.tracking_error(ahead, previous.q_rad)
+                keep = max(0.0, self.cfg.tracking_yield_fraction * budget - advance) / lag
+                q = np.asarray(q_measured, float)
+                previous = Setpoint(q + keep * (previous.q_rad - q), previous.dq_rad_s, previous.ddq_rad_s2)
+                self.smoother.state = previous
+                self.yields += 1
+        if not self.braking:
+            fr = self.filter.filter(previous.q_rad, v_nominal, self._v_cmd, previous.dq_rad_s, previous.ddq_rad_s2)
+            if fr.status == FilterStatus.FALLBACK:
+                self.brake(f"filter: {fr.reason}")
+            else:
+                status, sp = self.smoother.step(fr.command_rad_s)
+                if status != SmoothStatus.OK:
+                    self.brake("smoothing refused the command")
+                else:
+                    mon = self.monitor.check(sp, previous)
+                    if mon.ok:
+                        self._refused_in_row = 0
+                        self._v_cmd = sp.dq_rad_s if fr.stop_cycle else fr.command_rad_s
+                        return CycleResult(
+                            sp, False, "", fr, mon, fr.status == FilterStatus.MODIFIED, time.perf_counter() - t0
+                        )
+                    self.smoother.state = previous  # discard the unsafe setpoint
+                    self._refused_in_row += 1
+                    at_rest = not np.any(np.abs(verified.dq_rad_s) > 1e-3)
+                    if at_rest or self._refused_in_row >= self.cfg.monitor_backup_cycles:
+                        self.brake(f"monitor: {mon.reason}")
+                    else:
+                        backup = True
+        if (self.braking or backup) and self.smoother.state is previous and previous is not verified:
+            self.smoother.state = previous = verified  # stop along a verified stop, not a yielded one
+        status, sp = self.smoother.step(np.zeros(N_JOINTS))
+        if status != SmoothStatus.OK:
+            # Nothing left to compute with (non-finite state): hold the last setpoint at rest.
+            sp = Setpoint(previous.q_rad.copy(), np.zeros(N_JOINTS), np.zeros(N_JOINTS))
+        self._v_cmd = sp.dq_rad_s
+        if backup:
+            self.backups += 1
+            return CycleResult(sp, False, "", fr, mon, True, time.perf_counter() - t0, backup=True)
+        return CycleResult(sp, True, self.cause, fr, mon, True, time.perf_counter() - t0)

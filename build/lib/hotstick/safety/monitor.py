@@ -1,0 +1,275 @@
+"""The independent monitor: checks what will actually be sent, after the filter and the smoothing.
+
+The filter's guarantee is about the QP's answer; smoothing changes the command after it. So the
+monitor checks the next setpoint itself, and the jerk-limited stop from it: finite numbers, joint
+positions, speeds, accelerations and jerk within limits, and every clearance held at the setpoint
+and along the stop, from exact capsule distances (not the filter's linearization). It
+uses looser thresholds than the filter: the MAD plus position uncertainty plus the tracking budget
+(the arm lags its setpoints by up to that), and the tracking budget for contact; so it trips only
+when something upstream has gone wrong, yet what it passes keeps the real arm clear.
+If a check fails, the caller sends the brake instead.
+
+Along the stop, the clearances are evaluated at samples and bounded between them: a row's distance
+changes no faster than its capsules' points move, and a point moves at most sum_j R_j |dq_j| (R_j a
+bound on its distance from joint j's axis, from the DH lengths), so over an interval of path length
+L between samples with slacks s0 and s1 the slack stays >= (s0 + s1 - L) / 2. Samples alone let a
+fast stop pass through a thin conductor between two of them: in the 10,000-episode verification the
+tool, swung by the wrist at 2.8 rad/s, had a stop that crossed its target conductor between samples
+125 mm apart, and struck it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+import ruckig
+
+from hotstick.core.compiled import CompiledFunction
+from hotstick.core.kinematics import Kinematics
+from hotstick.core.robot import (
+    DDDQ_MAX_RAD_S3,
+    DDQ_MAX_RAD_S2,
+    DH_A_M,
+    DH_D_M,
+    DQ_MAX_RAD_S,
+    N_JOINTS,
+    Q_MAX_RAD,
+    Q_MIN_RAD,
+    Capsule,
+)
+from hotstick.core.scene import SceneGeometry
+from hotstick.core.smoothing import Setpoint
+from hotstick.safety.constraints import ClearanceRows, rows_sx
+
+_TOL = 1e-6
+REFINE_DEPTH = 2
+"""Levels of finer sampling for a stop interval whose bound fails (each divides it by stop_samples)."""
+
+
+@dataclass(frozen=True)
+class MonitorResult:
+    ok: bool
+    reason: str
+    """What failed ('' when ok)."""
+    min_slack_m: float
+    """Smallest clearance beyond the monitor's threshold, at the setpoint and along its stop."""
+    stop_time_s: float
+
+
+def monitor_rows(
+    kinematics: Kinematics,
+    scene: SceneGeometry,
+    *,
+    position_uncertainty_m: float,
+    target_conductor: int,
+    tracking_error_m: float,
+) -> ClearanceRows:
+    """The rows the monitor checks, with its thresholds: the MAD + uncertainty + the tracking budget
+    from energized conductors, the tracking budget for contact, and the setpoint may lead a tool
+    touching its target by the budget."""
+    return ClearanceRows(
+        kinematics,
+        scene,
+        clearance_m=scene.clearance_m + position_uncertainty_m + tracking_error_m,
+        contact_margin_m=tracking_error_m,
+        target_conductor=target_conductor,
+        target_touch_m=-tracking_error_m,
+        position_uncertainty_m=position_uncertainty_m,
+    )
+
+
+def capsule_reach_m(capsules: tuple[Capsule, ...]) -> np.ndarray:
+    """(n_capsules, 6): an upper bound, over all configurations, on the distance of any point of each
+    capsule from the axis of each joint (0 where the joint does not move it). Joint j turns DH frames
+    j+1.. about the z axis through frame j's origin; a point fixed in frame f lies within the DH
+    links' translations (|(d_i, a_i)| for i = j..f-1) plus its offset in frame f of that origin."""
+    link = np.hypot(DH_D_M, DH_A_M)
+    reach = np.zeros((len(capsules), N_JOINTS))
+    for c, cap in enumerate(capsules):
+        offset = max(float(np.linalg.norm(cap.point_a_m)), float(np.linalg.norm(cap.point_b_m)))
+        for j in range(cap.frame):
+            reach[c, j] = float(link[j : cap.frame].sum()) + offset
+    return reach
+
+
+def joint_travel_bound(v0, v1, dt, a, fabs=np.abs, fmin=np.minimum, fmax=np.maximum):
+    """The largest distance each joint can travel in dt, from speed |v0| to |v1|, with |acceleration|
+    <= a: the integral of the highest |v| those allow (it rises at a from both ends to a peak).
+    Elementwise; numpy by default, CasADi with its fabs, fmin and fmax."""
+    u0, u1 = fabs(v0), fabs(v1)
+    t_peak = fmin(fmax((u1 - u0 + a * dt) / (2 * a), 0.0), dt)
+    peak = u0 + a * t_peak
+    return 0.5 * (t_peak * (u0 + peak) + (dt - t_peak) * (peak + u1))
+
+
+class Monitor:
+    """Allocated once; `check` each cycle."""
+
+    def __init__(
+        self,
+        kinematics: Kinematics,
+        scene: SceneGeometry,
+        *,
+        position_uncertainty_m: float,
+        target_conductor: int,
+        cycle_s: float,
+        tracking_error_m: float,
+        stop_samples: int = 6,
+    ) -> None:
+        self.cycle_s = cycle_s
+        self._kin = kinematics
+        self.rows = monitor_rows(
+            kinematics,
+            scene,
+            position_uncertainty_m=position_uncertainty_m,
+            target_conductor=target_conductor,
+            tracking_error_m=tracking_error_m,
+        )
+        active = np.flatnonzero(self.rows.active)
+        self._names = [self.rows.names[int(i)] for i in active]
+        h = scene.n_conductors + len(scene.obstacle_names)
+        arm = kinematics.symbolic
+        hazards = ca.SX.sym("hazards", h, 7)
+        rows, _ = rows_sx(arm, hazards)
+        one = ca.Function(
+            "m1", [arm.q, arm.tool, ca.reshape(hazards.T, -1, 1)], [ca.vertcat(*[rows[i] for i in active])]
+        )
+        n = stop_samples + 1  # the setpoint and the samples of its stop
+        qs, vs = ca.MX.sym("qs", N_JOINTS, n), ca.MX.sym("vs", N_JOINTS, n)
+        a0 = ca.MX.sym("a0", N_JOINTS)  # the setpoint's acceleration
+        dt = ca.MX.sym("dt")  # time between stop samples
+        tool, haz = ca.MX.sym("tool", 2), ca.MX.sym("haz", h * 7)
+        # A loop over one compiled copy of the rows (map), not n inlined copies: small code, fast build.
+        d = one.map(n, "serial")(qs, ca.repmat(tool, 1, n), ca.repmat(haz, 1, n))
+        d_min = ca.DM(self.rows.d_min[active])
+        slack = d - ca.repmat(d_min, 1, n)  # (rows, samples)
+        # Between samples (module docstring): each row's slack stays >= (s0 + s1 - L) / 2, with L its
+        # capsules' reach times each joint's largest travel over the interval.
+        acc = ca.repmat(ca.DM(DDQ_MAX_RAD_S2 * (1 + 1e-3)), 1, n - 1)
+        travel = joint_travel_bound(vs[:, :-1], vs[:, 1:], dt, acc, ca.fabs, ca.fmin, ca.fmax)
+        # No joint is faster anywhere in a stop than |v0| + a0^2 / (2 j) (an acceleration still
+        # pushing on ramps down at the jerk limit first; a braking one only slows it): a joint at
+        # rest does not move at all, however long the interval.
+        top = ca.fabs(vs[:, 0]) + a0 * a0 / (2 * ca.DM(DDDQ_MAX_RAD_S3 * (1 - 1e-3)))
+        travel = ca.fmin(travel, dt * ca.repmat(top, 1, n - 1))
+        # Only rows to conductors and obstacles, the thin hazards a stop can pass through between
+        # samples. The ground and the arm's own links (>= 4.6 cm radius) are left to the samples: the
+        # capsule-wide bound is loose there (a tool swung at speed beside the forearm was refused for
+        # its tip's travel, though only its base passes the forearm); nothing passes through the
+        # ground, and a swung point dips below the chord between samples only by the sagitta L^2/8R
+        # (~1.4 mm for the tool's tip 125 mm apart on a 1.4 m radius).
+        swept = [k for k, r in enumerate(active) if self.rows.is_hazard_row[r]]
+        row_reach = ca.DM(self.rows.row_capsules[active[swept]] @ capsule_reach_m(kinematics.capsules))
+        s_swept = slack[swept, :]
+        between = 0.5 * (s_swept[:, :-1] + s_swept[:, 1:] - row_reach @ travel)
+        # The joints' room to their position limits at every sample, in the same call.
+        room = ca.fmin(qs - ca.repmat(ca.DM(Q_MIN_RAD), 1, n), ca.repmat(ca.DM(Q_MAX_RAD), 1, n) - qs)
+        at_samples = ca.mmin(slack) if len(active) else ca.MX(np.inf)
+        inf = ca.MX(np.inf)
+        per_interval = ca.vertcat(*[ca.mmin(between[:, k]) if swept else inf for k in range(n - 1)])
+        fn = ca.Function(
+            f"hs_monitor_swept_{h}h_{len(active)}r_{n}s",
+            [qs, vs, a0, dt, tool, haz],
+            [at_samples, per_interval, ca.mmin(room)],
+        )
+        self._fn = CompiledFunction(fn)
+        table = np.concatenate([scene.hazard_segments_m.reshape(-1, 6), scene.hazard_radii_m[:, None]], axis=1)
+        self._fn.bind(4, kinematics.tool_params)
+        self._fn.bind(5, table.ravel())
+        self._samples = stop_samples
+        self._fractions = (np.arange(stop_samples) + 1.0) / stop_samples
+        self._qs = np.zeros((n, N_JOINTS))
+        self._vs = np.zeros((n, N_JOINTS))
+        self._sub_qs = np.zeros((n, N_JOINTS))  # an interval's own samples, when it is refined
+        self._sub_vs = np.zeros((n, N_JOINTS))
+        # |q| <= 2 pi is the UR10 range (symmetric), so one table serves every check.
+        self._limits = np.concatenate(
+            [
+                DQ_MAX_RAD_S * (1 + _TOL),
+                DDQ_MAX_RAD_S2 * (1 + _TOL),
+                DDDQ_MAX_RAD_S3 * (1 + 1e-3),
+                np.maximum(-Q_MIN_RAD, Q_MAX_RAD),
+            ]
+        )
+        self._otg = ruckig.Ruckig(N_JOINTS)
+        self._inp, self._traj = ruckig.InputParameter(N_JOINTS), ruckig.Trajectory(N_JOINTS)
+        inp = self._inp
+        inp.control_interface = ruckig.ControlInterface.Velocity
+        inp.synchronization = ruckig.Synchronization.No
+        inp.target_velocity, inp.target_acceleration = [0.0] * N_JOINTS, [0.0] * N_JOINTS
+        inp.max_velocity = list(DQ_MAX_RAD_S * 1.01)
+        inp.max_acceleration = list(DDQ_MAX_RAD_S2)
+        inp.max_jerk = list(DDDQ_MAX_RAD_S3)
+
+    def tracking_error(self, q_measured: np.ndarray, q_setpoint: np.ndarray) -> float:
+        """The largest distance between a capsule point of the measured arm and the same point at the
+        setpoint (nan if the measurement is not finite)."""
+        d = self._kin.points(q_measured) - self._kin.points(q_setpoint)
+        return float(np.sqrt(np.max(np.einsum("ij,ij->i", d, d))))
+
+    def _refined(self, t0: float, span: float, depth: int) -> float:
+        """The lowest slack on the stop between t0 and t0 + span, from `stop_samples` finer samples and
+        the bound between them (refined again where it fails, `depth` more levels); < 0 refuses."""
+        at, n = self._traj.at_time, self._samples
+        step = span / n
+        for i in range(n + 1):
+            self._sub_qs[i], self._sub_vs[i], acc = at(t0 + i * step)
+            if i == 0:
+                a0 = np.asarray(acc)  # the rest of a stop is the stop from this state
+        at_samples, between, room = self._fn.call_free(
+            (0, 1, 2, 3), self._sub_qs.ravel(), self._sub_vs.ravel(), a0, step
+        )
+        if not room[0] >= 0.0:
+            return -np.inf  # a joint past its limit between the coarse samples: refused all the same
+        return self._scan(float(at_samples[0]), between, t0, step, depth)
+
+    def _scan(self, lowest: float, between: np.ndarray, t0: float, span: float, depth: int) -> float:
+        """`lowest` (the slack at the samples) lowered by each interval's bound, an interval whose bound
+        fails refined `depth` levels deep; returns as soon as it is below zero."""
+        if not lowest >= 0.0:
+            return lowest
+        for k in range(len(between)):
+            low = float(between[k])
+            if not low >= 0.0 and depth > 0:
+                low = self._refined(t0 + k * span, span, depth - 1)
+            lowest = min(lowest, low)
+            if not lowest >= 0.0:
+                return lowest
+        return lowest
+
+    def check(self, sp: Setpoint, previous: Setpoint) -> MonitorResult:
+        q, dq, ddq = sp.q_rad, sp.dq_rad_s, sp.ddq_rad_s2
+        if not np.isfinite(q.sum() + dq.sum() + ddq.sum()):
+            return MonitorResult(False, "non-finite setpoint", float("nan"), 0.0)
+        # All limit checks as one comparison against a stacked table (each numpy call costs ~2 us here).
+        jerk = (ddq - previous.ddq_rad_s2) / self.cycle_s
+        over = np.abs(np.concatenate([dq, ddq, jerk, q])) > self._limits
+        if over.any():
+            kind = ("joint speed limit", "joint acceleration limit", "joint jerk limit", "joint position limit")
+            return MonitorResult(False, kind[int(np.flatnonzero(over)[0]) // N_JOINTS], float("nan"), 0.0)
+        inp = self._inp
+        inp.current_position, inp.current_velocity, inp.current_acceleration = q.tolist(), dq.tolist(), ddq.tolist()
+        try:
+            res = self._otg.calculate(inp, self._traj)
+        except (RuntimeError, ValueError):
+            return MonitorResult(False, "no stop trajectory", float("nan"), 0.0)
+        if res not in (ruckig.Result.Working, ruckig.Result.Finished):
+            return MonitorResult(False, "no stop trajectory", float("nan"), 0.0)
+        duration = self._traj.duration
+        self._qs[0], self._vs[0] = q, dq
+        at = self._traj.at_time
+        for k, f in enumerate(self._fractions, start=1):
+            self._qs[k], self._vs[k], _ = at(duration * f)
+        at_samples, between, room = self._fn.call_free(
+            (0, 1, 2, 3), self._qs.ravel(), self._vs.ravel(), ddq, duration / self._samples
+        )
+        if room[0] < 0.0:
+            return MonitorResult(False, "joint position limit while stopping", float("nan"), duration)
+        # An interval whose bound fails is sampled again, finer (the bound is loose where a long tool
+        # swings about its base: the tip's worst-case reach counts for the whole capsule).
+        lowest = self._scan(float(at_samples[0]), between, 0.0, duration / self._samples, REFINE_DEPTH)
+        if not lowest >= 0.0:
+            return MonitorResult(False, "clearance at the setpoint or along its stop", lowest, duration)
+        return MonitorResult(True, "", lowest, duration)
