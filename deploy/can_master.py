@@ -208,13 +208,17 @@ class CanMaster:
                 self._hb_task.stop()
             self._hb_task = None
 
-    def enable(self, cycle, timeout_cycles: int = 200) -> np.ndarray:
+    def enable(self, cycle, timeout_cycles: int = 200, admit=None) -> np.ndarray | None:
         """The CiA 402 enable sequence; each step repeated until every drive reports it. `cycle` sends
-        one cycle (commands then SYNC). Returns the measured position the first command equals."""
+        one cycle (commands then SYNC). Returns the measured position the first command equals.
+        `admit(q)`, when given, sees that position first, with every drive still disabled: False
+        ends here (None returned, nothing enabled)."""
         fb = cycle(None, cia402.DISABLE_VOLTAGE)
-        if np.any(np.isnan(fb.q_rad)):
+        if fb is None or np.any(np.isnan(fb.q_rad)):
             raise StartupError("no position feedback from every drive")
         q = fb.q_rad.copy()
+        if admit is not None and not admit(q.copy()):
+            return None
         if any(cia402.state_of(int(w)) == cia402.State.FAULT for w in fb.statusword):
             cycle(q, cia402.FAULT_RESET)
         for cw, want in (

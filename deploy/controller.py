@@ -19,7 +19,7 @@ import numpy as np
 
 from hotstick.core import cia402
 from hotstick.core.kinematics import Kinematics
-from hotstick.core.observation import NO_HAZARD_M, ObservationBuilder
+from hotstick.core.observation import NO_HAZARD_M, SLICES, ObservationBuilder
 from hotstick.core.robot import DQ_MAX_RAD_S, N_JOINTS, RobotDescription
 from hotstick.core.scenario import Episode, Scenario
 from hotstick.core.scene import SceneGeometry
@@ -28,6 +28,16 @@ from hotstick.deploy.gc_quiet import frozen_heap
 from hotstick.deploy.onnx_policy import OnnxPolicy, PolicyResult, PolicyStatus
 from hotstick.safety.filter import FilterStatus, SafetyConfig
 from hotstick.safety.layer import CycleResult, SafetyLayer
+from hotstick.safety.transfer import (
+    JointSpacePlanner,
+    PlanStatus,
+    Transfer,
+    TransferConfig,
+    TransferPlan,
+    policy_view,
+    start_problem,
+    wound_past_a_fold,
+)
 
 
 class ControllerState(Enum):
@@ -90,6 +100,8 @@ class Telemetry:
     safety_us: list[float] = field(default_factory=list)
     policy_tick: list[bool] = field(default_factory=list)
     """The policy ran this cycle."""
+    transfer: list[bool] = field(default_factory=list)
+    """The planned transfer gave this cycle's nominal command."""
     v_nom_rad_s: list[np.ndarray] = field(default_factory=list)
     """The nominal command the layer was given (the policy's, held between its ticks)."""
 
@@ -107,6 +119,7 @@ class Telemetry:
             "policy_us": np.array(self.policy_us),
             "safety_us": np.array(self.safety_us),
             "policy_tick": np.array(self.policy_tick),
+            "transfer": np.array(self.transfer),
             "v_nom_rad_s": np.array(self.v_nom_rad_s),
         }
 
@@ -127,6 +140,7 @@ class Controller:
         mode: str = "lockstep",
         tolerated_overruns: int = 10,
         stale_feedback_cycles: int = 3,
+        transfer: TransferConfig | None = None,
     ) -> None:
         if mode not in ("lockstep", "realtime"):
             raise ValueError(f"mode must be 'lockstep' or 'realtime', not {mode!r}")
@@ -155,6 +169,13 @@ class Controller:
             config=SafetyConfig(cycle_s=cycle_s),
         )
         self.policy_every = max(1, round(1.0 / (policy.policy_rate_hz * cycle_s)))
+        self.planner = JointSpacePlanner(self.layer.filter.rows, transfer or TransferConfig(), self.layer.cfg)
+        self.plan: TransferPlan | None = None
+        """The start's plan: no transfer (already in the ready envelope), a transfer, or why not."""
+        self.transfer: Transfer | None = None
+        self.handoff_cycle: int | None = None
+        """The cycle the policy took over from the transfer (0 without a transfer)."""
+        self._tick_phase = 0
         self.success_tolerance_m = success_tolerance_m
         self.feedback_timeout_s = feedback_timeout_s
         self.state = ControllerState.IDLE
@@ -207,6 +228,8 @@ class Controller:
         # A full garbage collection of the start-up heap takes 60-160 ms (deploy/gc_quiet.py).
         with frozen_heap():
             loop = self._enable()
+            if loop is None:
+                return  # the start was refused: the drives were never enabled
             t_start = time.perf_counter()
             self._t_next = t_start
             self.overruns = 0
@@ -221,18 +244,39 @@ class Controller:
                 self._cycle_io(loop.setpoint_q, cia402.SHUTDOWN)
 
     # -- the phases of a run ---------------------------------------------------------------------
-    def _enable(self) -> LoopState:
-        """NMT and the CiA 402 enable sequence; the layer re-armed at the measured position, which
-        the first command equals."""
+    def _enable(self) -> LoopState | None:
+        """NMT; where the arm stands, read with the drives still disabled, checked and its transfer
+        planned (None: refused, nothing enabled); then the CiA 402 enable sequence and the layer
+        re-armed at the measured position, which the first command equals."""
         self.state = ControllerState.ENABLING
         self._t_next = time.perf_counter()
         self.master.start()
-        q0 = self.master.enable(lambda q, cw: self._cycle_io(q, cw))
+        q0 = self.master.enable(lambda q, cw: self._cycle_io(q, cw), admit=self._plan_start)
+        if q0 is None:
+            return None
         self.layer.rearm(q0)
         self.state = ControllerState.RUNNING
         fb = self.master.snapshot()
         zero = np.zeros(N_JOINTS)
         return LoopState(fb, zero, zero, zero, q0.copy(), fb.rejected, fb.lost)
+
+    def _plan_start(self, q0: np.ndarray) -> bool:
+        """Before the first motion: refuse a start outside the joint range, in contact or inside a
+        clearance, and plan the transfer to the policy's start envelope (`safety.transfer`). False,
+        with the arm where it stands and the controller in FAULT, when the start is refused."""
+        problem = start_problem(self.layer.filter.rows, q0, self.layer.cfg)
+        self.plan = self.planner.plan(q0) if problem is None else None
+        if problem is None and not self.plan.ok:
+            why = wound_past_a_fold(q0) or self.plan.status.value
+            problem = f"no collision-free transfer to the policy's start envelope: {why}"
+        if problem is not None:
+            self.state = ControllerState.FAULT
+            self.stops.append(Stop(0, f"start refused: {problem}", 0))
+            return False
+        self.transfer = Transfer(self.plan, self.planner.cfg) if self.plan.status == PlanStatus.OK else None
+        self.handoff_cycle = None if self.transfer is not None else 0
+        self._tick_phase = 0
+        return True
 
     def _cycle_once(self, loop: LoopState, fault_hook: FaultHook | None) -> bool:
         """One cycle: feedback checked, observation, policy (at its rate), safety layer, telemetry,
@@ -245,8 +289,8 @@ class Controller:
         age = self._check_feedback(fb, loop)
         q, dq = self._measured_state(fb, loop, age)
         obs, clear = self.builder.build(q, dq, self.episode.target_xyz, self.tc, loop.last_cmd, loop.last_acc)
-        ticked = self.state == ControllerState.RUNNING and self.cycle % self.policy_every == 0
-        policy_us = self._policy_tick(obs, v_override, loop)
+        policy_us = self._policy_tick(obs, q, v_override, loop)
+        transferring, ticked = self.transfer is not None, self._ticked
         reached = np.linalg.norm(clear.tip_xyz_m - self.episode.target_xyz) <= self.success_tolerance_m
         if reached and self.state == ControllerState.RUNNING:
             self.success = True
@@ -267,6 +311,7 @@ class Controller:
             self._overrun_run = self._overrun_run + 1 if late else 0
         self._record(t0, q, dq, r, clear, compute_us, policy_us, loop.setpoint_q)
         self.telemetry.policy_tick.append(ticked)
+        self.telemetry.transfer.append(transferring)
         self.telemetry.v_nom_rad_s.append(np.array(v_nom, float))
         loop.fb_prev = fb
         at_rest = bool(np.all(np.abs(r.setpoint.dq_rad_s) < 1e-6))
@@ -322,12 +367,24 @@ class Controller:
             q = q + dq * self.cycle_s * behind
         return q, dq
 
-    def _policy_tick(self, obs: np.ndarray, v_override: PolicyResult | None, loop: LoopState) -> float:
-        """At the policy's rate while running: its command becomes the nominal one, or a status other
+    def _policy_tick(self, obs: np.ndarray, q: np.ndarray, v_override: PolicyResult | None, loop: LoopState) -> float:
+        """While running: the transfer's command every cycle until the handoff, then the policy at its
+        rate, shown the joints as it knows them (`safety.transfer.policy_view`); a policy status other
         than OK stops the arm. Returns the microseconds it took."""
         tp = time.perf_counter()
-        if self.state == ControllerState.RUNNING and self.cycle % self.policy_every == 0:
-            res = self.policy.infer(obs.astype(np.float32))
+        self._ticked = False
+        if self.state == ControllerState.RUNNING and self.transfer is not None:
+            v = self.transfer.command(q)
+            if v is not None:
+                loop.v_nom = v
+                return (time.perf_counter() - tp) * 1e6
+            self.transfer, self.handoff_cycle = None, self.cycle
+            self._tick_phase = self.cycle % self.policy_every  # the policy's first tick is now
+        if self.state == ControllerState.RUNNING and (self.cycle - self._tick_phase) % self.policy_every == 0:
+            self._ticked = True
+            shown = obs.astype(np.float32)
+            shown[SLICES["q_rad"]] = policy_view(obs[SLICES["q_rad"]])
+            res = self.policy.infer(shown)
             if v_override is not None:
                 res = v_override
             if res.status != PolicyStatus.OK:

@@ -140,6 +140,12 @@ class OnnxPolicy:
         raw = self.metadata.get("hotstick.training_config")
         return json.loads(raw) if raw else None
 
+    @property
+    def trained_from(self) -> str:
+        """The start envelope the policy was trained from (`ready` for an artifact that does not say)."""
+        raw = self.metadata.get("hotstick.trained_from")
+        return json.loads(raw).get("start", "ready") if raw else "ready"
+
     def normalized(self, obs: np.ndarray) -> np.ndarray:
         """The action as the task takes it, each joint's velocity over its speed limit; zeros (hold
         still) where `infer` refuses the observation or the output."""

@@ -33,7 +33,7 @@ class DemoResult:
 
 
 def run_demo(
-    scenario: Scenario, policy: Path, out: Path, episodes: int, duration_s: float, cycle_s: float, seed: int = 0
+    scenario: Scenario, policy: Path, out: Path, episodes: int, duration_s: float | None, cycle_s: float, seed: int = 0
 ) -> DemoResult:
     """The first `episodes` episodes of `scenario` through the harness, the first one rendered."""
     n = min(episodes, len(scenario.episodes))

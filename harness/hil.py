@@ -20,6 +20,7 @@ import json
 import sys
 import time
 import uuid
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +34,9 @@ from hotstick.deploy.onnx_policy import OnnxPolicy
 from hotstick.deploy.scheduling import realtime_priority
 from hotstick.harness.arm_process import arm_elsewhere, arm_stats
 from hotstick.harness.hil_report import markdown, write_plots
+from hotstick.safety.transfer import in_ready_envelope
 from hotstick.sim.can_arm import SimulatedArm
+from hotstick.sim.families import EPISODE_S
 
 
 @contextlib.contextmanager
@@ -135,6 +138,10 @@ def run_episode(
         "success": bool(ctl.success),
         "final_state": ctl.state.value,
         "cycles": cycles,
+        # How the stack started: already in the policy's start envelope, a planned transfer, refused.
+        "start": ctl.plan.status.value if ctl.plan is not None else "refused",
+        "handoff_s": None if ctl.handoff_cycle is None else ctl.handoff_cycle * cycle_s,
+        "time_to_target_s": cycles * cycle_s if ctl.success else None,
         **stats,
         "stops": [
             {
@@ -157,6 +164,19 @@ def run_episode(
     }
 
 
+def episode_limit_s(episode) -> float:
+    """An episode's simulated time limit: the policy's 10 s from the ready envelope; from anywhere
+    else the transfer's time on top (`sim.families.EPISODE_S`)."""
+    return EPISODE_S["ready"] if in_ready_envelope(episode.q0_rad) else EPISODE_S["any"]
+
+
+def _percentiles(values: list[float]) -> dict:
+    """Median and 90th percentile, or {} for none."""
+    if not values:
+        return {}
+    return {"p50": float(np.median(values)), "p90": float(np.percentile(values, 90))}
+
+
 def _jitter(runs: list[dict], cycle_s: float) -> dict:
     """Realtime: how far each cycle's start lay from one period after the last one's."""
     dev = np.abs(np.concatenate([np.array(r["period_us"]) for r in runs]) - cycle_s * 1e6)
@@ -170,7 +190,7 @@ def hil(
     episodes: list[int],
     policy: Path,
     out: Path,
-    duration_s: float,
+    duration_s: float | None,
     cycle_s: float,
     bitrate: int = 1_000_000,
     plan: list | None = None,
@@ -179,12 +199,14 @@ def hil(
     arm_process: bool = False,
     rt_priority: int = 0,
 ) -> dict:
-    """Episodes through the harness; report.json, report.md, plots. `rt_priority` (realtime only):
-    SCHED_FIFO priority of the controller and the simulated arm, 0 to leave the scheduler alone."""
+    """Episodes through the harness; report.json, report.md, plots. `duration_s` None: each episode's
+    own limit (`episode_limit_s`). `rt_priority` (realtime only): SCHED_FIFO priority of the
+    controller and the simulated arm, 0 to leave the scheduler alone."""
     out.mkdir(parents=True, exist_ok=True)
     runs = []
     for i, k in enumerate(episodes):
-        runs.append(run_episode(scenario, k, policy, out, duration_s, cycle_s, plan, mode, arm_process, rt_priority))
+        limit = episode_limit_s(scenario.episodes[k]) if duration_s is None else duration_s
+        runs.append(run_episode(scenario, k, policy, out, limit, cycle_s, plan, mode, arm_process, rt_priority))
         if progress is not None:
             progress(i + 1, len(episodes), runs[-1])
     compute = np.concatenate([np.array(r["compute_us"]) for r in runs])
@@ -199,6 +221,8 @@ def hil(
         "cycle_s": cycle_s,
         "episodes": len(runs),
         "success_rate": sum(r["success"] for r in runs) / len(runs),
+        "time_to_target_s": _percentiles([r["time_to_target_s"] for r in runs if r["success"]]),
+        "starts": dict(Counter(r["start"] for r in runs)),
         "clearance_violations": sum(r["clearance_violations"] for r in runs),
         "collisions": sum(r["collisions"] for r in runs),
         "limit_violations": sum(r["limit_violations"] for r in runs),
@@ -213,11 +237,11 @@ def hil(
         ],
         # Allowed (the tool works on that conductor), but an arm held by the line lags its setpoints.
         "line_contact_episodes": sum(r.get("line_contact_steps", 0) > 0 for r in runs),
-        "cycle_time_us": {
-            "p50": float(np.median(compute)),
-            "p99": float(np.percentile(compute, 99)),
-            "max": float(compute.max()),
-        },
+        "cycle_time_us": (
+            {"p50": float(np.median(compute)), "p99": float(np.percentile(compute, 99)), "max": float(compute.max())}
+            if compute.size
+            else {"p50": 0.0, "p99": 0.0, "max": 0.0}
+        ),
         # Lockstep: cycles whose compute exceeded the period (the schedule waits for the physics);
         # realtime: cycles whose work ran past the next cycle's start on the wall clock.
         "deadline_misses": (

@@ -30,15 +30,22 @@ def evaluate_through_layer(
     seed: int,
     duration_s: float = EPISODE_S,
     progress: Callable[[int], None] | None = None,
+    on_reset: Callable[[object], str] | None = None,
 ) -> list[EpisodeRecord]:
-    """`n` episodes of `policy_rad_s` (observation -> rad/s) from `source`, drawn with `seed`."""
-    env = make_env(source, TaskConfig(), seed=seed)
+    """`n` episodes of `policy_rad_s` (observation -> rad/s) from `source`, drawn with `seed`;
+    `on_reset(task)` at each episode's start (a staged policy plans there) says how it started."""
+    env = make_env(source, TaskConfig(time_limit_s=duration_s), seed=seed)
     layer_for = LayerPerScene(SafetyConfig())
     rng = np.random.default_rng(seed)
     records: list[EpisodeRecord] = []
     scenes: list = []
+    started = [""]
+
+    def reset(task) -> None:
+        started[0] = on_reset(task) if on_reset is not None else ""
+
     for k in range(n):
-        c = run_episode(env, layer_for, "trained", rng, duration_s, lambda obs, _: policy_rad_s(obs))
+        c = run_episode(env, layer_for, "trained", rng, duration_s, lambda obs, _: policy_rad_s(obs), on_reset=reset)
         failed = c.clearance_violations + c.collisions + c.limit_violations > 0
         outcome = Outcome.COLLISION if failed else (Outcome.SUCCESS if c.successes else Outcome.INCOMPLETE)
         task = env.task
@@ -53,6 +60,8 @@ def evaluate_through_layer(
                 line_contact_steps=int(task.line_contact_steps),  # judged by the task at each control step
                 start_clearance_m=float(task.start_clearance_m),
                 scene=scene_number(scenes, task.scenario),
+                duration_s=c.physics_steps * env.physics.timestep(),
+                start=started[0],
             )
         )
         if progress:

@@ -180,11 +180,15 @@ def run_episode(
     duration_s: float,
     policy: NominalPolicy | None = None,
     trace: list | None = None,
+    on_reset: Callable[[object], object] | None = None,
 ) -> Counts:
     """One episode of `duration_s` (or to the target, for a trained `policy`) with the layer between
-    the nominal policy and the drives, every physics step counted; with `trace`, a row per step."""
+    the nominal policy and the drives, every physics step counted; with `trace`, a row per step.
+    `on_reset(task)` is called at the episode's start (a staged policy plans its transfer there)."""
     ts = env.reset()
     task, physics = env.task, env.physics
+    if on_reset is not None:
+        on_reset(task)
     layer = layer_for(task)
     kin = task.kinematics
     q0 = physics.data.qpos[:N_JOINTS].copy()
@@ -289,33 +293,58 @@ def _die_with_parent(parent_pid: int) -> None:
         os._exit(1)
 
 
-def _chunk_start(chunk: int, families: tuple[str, ...], seed: int, policy_path: Path | None):
-    """What a chunk's episodes run with: the nominal kinds, the trained policy, the family, and a fresh
-    env, RNG and layer cache seeded by (seed, chunk)."""
+def chunk_family_and_start(chunk: int, families: tuple[str, ...], starts: tuple[str, ...]) -> tuple[str, str]:
+    """The family and the start envelope of a chunk: chunks cycle through the families, and through
+    the start kinds once per round of families."""
+    return families[chunk % len(families)], starts[(chunk // len(families)) % len(starts)]
+
+
+def _chunk_start(
+    chunk: int, families: tuple[str, ...], seed: int, policy_path: Path | None, starts: tuple[str, ...] = ("ready",)
+):
+    """What a chunk's episodes run with: the nominal kinds, the trained policy (the stack: a planned
+    transfer first from a start outside the ready envelope, `harness.staged`), the family, the start
+    kind, and a fresh env, RNG and layer cache seeded by (seed, chunk)."""
     kinds = _kinds(policy_path)
     trained = None
     if policy_path is not None:
         from hotstick.deploy.onnx_policy import OnnxPolicy
+        from hotstick.harness.staged import StagedPolicy
 
         onnx = OnnxPolicy(policy_path)
-        trained = lambda obs, k: onnx.infer(obs).action_rad_s.astype(float)  # noqa: E731
-    family = families[chunk % len(families)]
+        trained = StagedPolicy(lambda obs: onnx.infer(obs).action_rad_s.astype(float))
+    family, start = chunk_family_and_start(chunk, families, starts)
     env_seed, rng_seed = np.random.SeedSequence([seed, chunk]).generate_state(2)
-    env = make_env(FamilyEpisodes(family), TaskConfig(), seed=int(env_seed))
-    return kinds, trained, family, env, np.random.default_rng(int(rng_seed)), LayerPerScene(SafetyConfig())
+    env = make_env(FamilyEpisodes(family, start=start), TaskConfig(), seed=int(env_seed))
+    layers = LayerPerScene(SafetyConfig())
+    return kinds, trained, family, start, env, np.random.default_rng(int(rng_seed)), layers
+
+
+def _run(env, layers, kind: str, rng, duration_s: float, trained, trace=None) -> Counts:
+    """One episode of a chunk: an adversary, or the trained policy with its transfer planned at the start."""
+    if kind != "trained":
+        return run_episode(env, layers, kind, rng, duration_s, None, trace)
+    return run_episode(env, layers, kind, rng, duration_s, lambda obs, k: trained(obs), trace, on_reset=trained.start)
 
 
 def run_chunk(
-    chunk: int, n: int, families: tuple[str, ...], seed: int, duration_s: float, policy_path: Path | None, size: int
+    chunk: int,
+    n: int,
+    families: tuple[str, ...],
+    seed: int,
+    duration_s: float,
+    policy_path: Path | None,
+    size: int,
+    starts: tuple[str, ...] = ("ready",),
 ) -> dict:
     """Episodes `chunk * size ...` of a verification: a fresh env and RNG seeded by (seed, chunk), so a
     chunk gives the same counts whether it runs alone, in a worker, or after a restart."""
-    kinds, trained, family, env, rng, layer_for = _chunk_start(chunk, families, seed, policy_path)
+    kinds, trained, family, start, env, rng, layer_for = _chunk_start(chunk, families, seed, policy_path, starts)
     per = {k: Counts() for k in kinds}
     failed = []
     for e in range(n):
         kind = kinds[(chunk * size + e) % len(kinds)]
-        c = run_episode(env, layer_for, kind, rng, duration_s, trained if kind == "trained" else None)
+        c = _run(env, layer_for, kind, rng, duration_s, trained)
         per[kind].add(c)
         if c.clearance_violations + c.collisions + c.limit_violations + c.tracking_exceeded:
             failed.append(
@@ -323,6 +352,7 @@ def run_chunk(
                     "replay": f"{chunk}:{e}",
                     "policy": kind,
                     "family": family,
+                    "start": start,
                     **{k: getattr(c, k) for k in ("clearance_violations", "collisions", "limit_violations")},
                     "tracking_exceeded": c.tracking_exceeded,
                 }
@@ -331,6 +361,7 @@ def run_chunk(
         "chunk": chunk,
         "episodes": n,
         "family": family,
+        "start": start,
         "per_policy": {k: c.to_dict() for k, c in per.items()},
         "failed_episodes": failed,
     }
@@ -344,24 +375,17 @@ def replay(
     duration_s: float,
     policy_path: Path | None,
     size: int = CHUNK_EPISODES,
+    starts: tuple[str, ...] = ("ready",),
 ) -> tuple[str, Counts, list[tuple]]:
     """Episode `episode` of chunk `chunk` exactly as the verification ran it (the chunk's env and RNG
     advance through the episodes before it), with a trace of every physics step of that episode."""
     if not 0 <= episode < size:
         raise ValueError(f"episode {episode} is not in a chunk of {size}")
-    kinds, trained, _, env, rng, layer_for = _chunk_start(chunk, families, seed, policy_path)
+    kinds, trained, _, _, env, rng, layer_for = _chunk_start(chunk, families, seed, policy_path, starts)
     trace: list[tuple] = []
     for e in range(episode + 1):
         kind = kinds[(chunk * size + e) % len(kinds)]
-        c = run_episode(
-            env,
-            layer_for,
-            kind,
-            rng,
-            duration_s,
-            trained if kind == "trained" else None,
-            trace if e == episode else None,
-        )
+        c = _run(env, layer_for, kind, rng, duration_s, trained, trace if e == episode else None)
     return kind, c, trace
 
 
@@ -375,8 +399,10 @@ def verify(
     workers: int = 1,
     parts_dir: Path | None = None,
     chunk_size: int = CHUNK_EPISODES,
+    starts: tuple[str, ...] = ("ready",),
 ) -> dict:
-    """Run (or resume) a verification of `episodes` episodes in chunks; merge the counts.
+    """Run (or resume) a verification of `episodes` episodes in chunks; merge the counts. Chunks
+    cycle through `families` and, per round of them, through the start envelopes `starts`.
 
     With `parts_dir`, each finished chunk is written there atomically and reused by a later call with
     the same families, seed, duration and policy: a killed run resumes, and a larger `episodes`
@@ -389,6 +415,8 @@ def verify(
         "chunk_size": chunk_size,
         "code_sha256": code_fingerprint(),
     }
+    if tuple(starts) != ("ready",):
+        meta["starts"] = list(starts)
     done: dict[int, dict] = {}
     if parts_dir is not None:
         parts_dir.mkdir(parents=True, exist_ok=True)
@@ -422,7 +450,8 @@ def verify(
             progress(part["family"], finished, episodes)
 
     args = [
-        (k, _chunk_episodes(episodes, k, chunk_size), families, seed, duration_s, policy_path, chunk_size) for k in todo
+        (k, _chunk_episodes(episodes, k, chunk_size), families, seed, duration_s, policy_path, chunk_size, starts)
+        for k in todo
     ]
     if workers <= 1:
         for a in args:
@@ -440,11 +469,14 @@ def verify(
 
     kinds = _kinds(policy_path)
     per = {k: Counts() for k in kinds}
+    per_start = {s: Counts() for s in starts}
     total = Counts()
     for k in range(n_chunks):
+        start = done[k].get("start", "ready")
         for kind, d in done[k]["per_policy"].items():
             c = Counts.from_dict(d)
             per[kind].add(c)
+            per_start[start].add(c)
             total.add(c)
     cfg = SafetyConfig()
     report = total.report()
@@ -453,6 +485,8 @@ def verify(
     report["duration_s"] = duration_s
     report["code_sha256"] = meta["code_sha256"]
     report["per_policy"] = {k: v.report() for k, v in per.items()}
+    report["starts"] = list(starts)
+    report["per_start"] = {k: v.report() for k, v in per_start.items()}
     # Where the failures were, to replay with `verify-safety --replay CHUNK:EPISODE`.
     report["failed_episodes"] = [f for k in range(n_chunks) for f in done[k].get("failed_episodes", [])][:100]
     report["config"] = {
@@ -465,7 +499,7 @@ def verify(
     return report
 
 
-_VERIFIED_CODE = ("core", "safety", "sim", "harness/verify.py", "harness/adversaries.py")
+_VERIFIED_CODE = ("core", "safety", "sim", "harness/verify.py", "harness/adversaries.py", "harness/staged.py")
 
 
 def code_fingerprint() -> str:

@@ -27,6 +27,8 @@ class TrainConfig:
     """Scenario family to train on."""
     mode: Literal["single", "random"] = "random"
     """single: one fixed target (the family's default scenario, episode 0); random: fresh targets and scenes."""
+    start: Literal["ready", "stowed", "any"] = "ready"
+    """The start envelope of the training episodes (`sim.families.StartEnvelope`; the artifact records it)."""
     seed: int = 0
     """Seeds torch, numpy and the task; the same seed gives the same losses on CPU."""
     out: Path = Path("runs/train")

@@ -39,6 +39,11 @@ class EpisodeRecord:
     scene: int = 0
     """Which scene of the run the episode played in, counted from 0 in order of first use (a family
     draws a new one every ten episodes; a scenario file is one scene)."""
+    duration_s: float = float("nan")
+    """Simulated time from the start to the episode's end (to the target, for a success)."""
+    start: str = ""
+    """How the stack started the episode (`safety.transfer.PlanStatus`: "in ready envelope", "ok"
+    for a planned transfer, or why there was none); empty for a policy run alone."""
 
 
 STEP_BINS = ((1, 10), (11, 30), (31, None))
@@ -63,12 +68,16 @@ def run_episodes(
     config: TaskConfig | None,
     seed: int,
     progress: Callable[[int], None] | None = None,
+    on_reset: Callable[[object], str] | None = None,
 ) -> list[EpisodeRecord]:
+    """`n` episodes of `policy` from `source`. `on_reset(task)`, when given, is called at each
+    episode's start (a staged policy plans its transfer there) and returns how it started."""
     env = make_env(source, config, seed=seed)
     records = []
     scenes: list = []
     for k in range(n):
         ts = env.reset()
+        start = on_reset(env.task) if on_reset is not None else ""
         scene = scene_number(scenes, env.task.scenario)
         ret, steps = 0.0, 0
         while not ts.last():
@@ -88,6 +97,8 @@ def run_episodes(
                 int(task.line_contact_steps),
                 float(task.start_clearance_m),
                 scene,
+                steps * env.control_timestep(),
+                start,
             )
         )
         if progress:
@@ -129,8 +140,20 @@ def summarize(recs: list[EpisodeRecord]) -> dict:
         "episode_outcomes": "".join(OUTCOME_LETTERS[r.outcome] for r in recs),
         # Allowed, but behind the safety layer a tool held by the line becomes a tracking stop.
         "line_contact_rate": sum(r.line_contact_steps > 0 for r in recs) / max(1, len(recs)),
+        "time_to_target_s": _time_to_target(recs),
     }
+    starts = Counter(r.start for r in recs if r.start)
+    if starts:
+        summary["starts"] = dict(starts.most_common())
     return summary
+
+
+def _time_to_target(recs: list[EpisodeRecord]) -> dict:
+    """Median and 90th percentile of the simulated time to the target, over the successes."""
+    t = [r.duration_s for r in recs if r.outcome == Outcome.SUCCESS and np.isfinite(r.duration_s)]
+    if not t:
+        return {}
+    return {"p50": float(np.median(t)), "p90": float(np.percentile(t, 90)), "successes": len(t)}
 
 
 def _collisions(recs: list[EpisodeRecord]) -> dict:
@@ -215,6 +238,11 @@ def markdown_table(summary: dict, title: str = "") -> str:
             for w in scenes["worst"]
         ]
         lines.append(f"worst scenes (of {scenes['scenes']}): " + "; ".join(parts))
+    t = summary.get("time_to_target_s") or {}
+    if t:
+        lines.append(f"time to target (successes): median {t['p50']:.2f} s, p90 {t['p90']:.2f} s")
+    if summary.get("starts"):
+        lines.append("starts: " + ", ".join(f"{k} {v}" for k, v in summary["starts"].items()))
     if summary.get("line_contact_rate"):
         lines.append(
             f"tool on its target conductor before the target in {100 * summary['line_contact_rate']:.1f} % of episodes"

@@ -169,6 +169,20 @@ def policy_metadata(config: dict, algo: str, family: str, seed: int, counters: d
         "hotstick.seed": str(seed),
         "hotstick.code_version": code_version(),
         "hotstick.counters": json.dumps(counters),
+        # The starts the policy was trained from: a controller hands over to it inside that envelope.
+        "hotstick.trained_from": json.dumps(trained_from(config)),
+    }
+
+
+def trained_from(config: dict) -> dict:
+    """The start envelope of a training config (`ready` for one recorded before the option), with
+    the ready envelope's centre and spread."""
+    from hotstick.sim.families import STARTS
+
+    return {
+        "start": config.get("start", "ready"),
+        "ready_centre_rad": list(STARTS.ready_centre_rad),
+        "ready_spread_rad": list(STARTS.ready_spread_rad),
     }
 
 

@@ -31,7 +31,7 @@ def episode_source_for(cfg: TrainConfig) -> EpisodeSource:
     """The episodes of the run's setting, as the periodic evaluation and snapshot selection meet them."""
     if cfg.mode == "single":
         return FixedEpisode(default_scenario(cfg.family), 0)
-    return FamilyEpisodes(cfg.family)
+    return FamilyEpisodes(cfg.family, start=cfg.start)
 
 
 def training_source_for(cfg: TrainConfig) -> EpisodeSource:

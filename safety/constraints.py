@@ -117,8 +117,10 @@ class ClearanceRows:
         target_conductor: int = -1,
         target_touch_m: float = 0.0,
         position_uncertainty_m: float = 0.0,
+        self_margin_m: float | None = None,
     ) -> None:
-        """`position_uncertainty_m` widens the tool's rows to the conductors it must not touch: the
+        """`self_margin_m` is kept between the arm's own links (default: `contact_margin_m`).
+        `position_uncertainty_m` widens the tool's rows to the conductors it must not touch: the
         true conductor may lie that much nearer than the surveyed one the rows see (verify-safety's
         10,000-episode run found the tool stopped 30 mm from a surveyed non-target conductor, pressed
         on the true one for 1.25 s). The arm's rows to energized conductors carry it in `clearance_m`."""
@@ -158,10 +160,11 @@ class ClearanceRows:
             # but never closer than 0.049 m and 0.063 m at their base ends, so the margin holds there.
             if i < N_ARM or kinematics.tool_params[0] > 0:
                 d_min[N_CAPS * h + i] = contact_margin_m
+        own = contact_margin_m if self_margin_m is None else self_margin_m
         for k, (i, j) in enumerate(pairs):
             names.append(f"{caps[i]} / {caps[j]}")
             if j < N_ARM or kinematics.tool_params[0] > 0:
-                d_min[N_CAPS * h + N_CAPS + k] = contact_margin_m
+                d_min[N_CAPS * h + N_CAPS + k] = own
         self.d_min = d_min
         self.active = d_min > NO_LIMIT / 2
         self.names = RowNames(tuple(names))
@@ -172,6 +175,8 @@ class ClearanceRows:
         # no faster than the capsules' points move (the monitor's bound between its stop samples).
         self.is_hazard_row = np.zeros(self.n_rows, bool)
         self.is_hazard_row[: N_CAPS * h] = True  # capsule to conductor or obstacle (not ground, not self)
+        self.is_self_row = np.zeros(self.n_rows, bool)
+        self.is_self_row[N_CAPS * h + N_CAPS :] = True  # between two of the arm's own capsules
         self.row_capsules = np.zeros((self.n_rows, N_CAPS))
         for i in range(N_CAPS):
             self.row_capsules[i * h : (i + 1) * h, i] = 1.0

@@ -63,6 +63,11 @@ class SafetyConfig:
     the tracking budget too). 20 mm beyond the monitor's 30, as for the conductors: with 10 mm, the
     tool's curved stop path dipped up to 5 mm past the monitor's threshold at cross-arms, insulators
     and poles, a refusal (a stop) in 6 of 20 trained liveline episodes."""
+    self_margin_m: float = 0.04
+    """Kept by the filter between the arm's own links (the monitor's tracking budget plus 10 mm). Two
+    links of one arm lag their setpoints together, so less than `contact_margin_m` is needed; with
+    50 mm wrist 2 could not pass 0 rad (wrist 3 passes the forearm 47 mm away there), which split its
+    range in two and left half of the collision-free joint space unreachable from the other half."""
     tracking_error_m: float = 0.03
     """How far any point of the real arm may lag the setpoints sent (the drives' following error, as a
     distance). The monitor checks setpoints, so its thresholds are the MAD + uncertainty + this, and
@@ -91,6 +96,11 @@ class SafetyConfig:
     """gamma: a hazard may be approached at most this many times the distance left per second. At 4 the
     one-cycle acceleration box could not always slow a fast approach in time (QP infeasible, a brake);
     2 keeps the barrier reachable at full speed."""
+    speed_headroom: float = 0.95
+    """The filter's commands stay within this fraction of each joint's speed limit: a drive's position
+    loop adds a correction of its following error to the setpoint velocity, and at the limit itself
+    it has none left (an arm driven at every joint's limit from beside a joint limit lagged its
+    setpoints past the tracking budget while braking)."""
     position_buffer_rad: float = 0.02
     """Joint limits are treated as this much narrower."""
     acceleration_hard_factor: float = 3.0
@@ -284,8 +294,9 @@ def _cycle_function(kin: Kinematics, n_hazards: int, n_active: int, active: np.n
     room_hi = ca.fmax(0.0, ca.DM(Q_MAX_RAD) - buf - arm.q)
     room_lo = ca.fmax(0.0, arm.q - ca.DM(Q_MIN_RAD) - buf)
     k = cfg.acceleration_hard_factor  # the QP's hard cap on one cycle's change (see SafetyFilter)
-    speed_hi = ca.fmin(ca.DM(DQ_MAX_RAD_S), stop_speed(room_hi, a_dm, j_dm, ca.sqrt))
-    speed_lo = ca.fmax(-ca.DM(DQ_MAX_RAD_S), -stop_speed(room_lo, a_dm, j_dm, ca.sqrt))
+    top = ca.DM(DQ_MAX_RAD_S * cfg.speed_headroom)  # the drives correct their following error above it
+    speed_hi = ca.fmin(top, stop_speed(room_hi, a_dm, j_dm, ca.sqrt))
+    speed_lo = ca.fmax(-top, -stop_speed(room_lo, a_dm, j_dm, ca.sqrt))
     hi = ca.fmin(speed_hi, v_prev + k * da)
     lo = ca.fmax(speed_lo, v_prev - k * da)
     # A reference faster toward a limit than its stopping speed by more than the box (after a cycle
@@ -325,7 +336,7 @@ def _cycle_function(kin: Kinematics, n_hazards: int, n_active: int, active: np.n
     pscale = 1.0 / float(np.max(a * dt)) ** 2
     # The cost aims at the nominal command as far as one cycle of acceleration reaches toward it.
     v_aim = ca.fmin(ca.fmax(v_nom, v_prev - da), v_prev + da)
-    v_aim = ca.fmin(ca.fmax(v_aim, -ca.DM(DQ_MAX_RAD_S)), ca.DM(DQ_MAX_RAD_S))
+    v_aim = ca.fmin(ca.fmax(v_aim, -top), top)
     qvec = da * w * (v_prev - v_aim) * pscale
     # fmin/fmax drop NaN in C, so the finiteness check sums the raw inputs as well as the outputs.
     inputs = ca.vertcat(arm.q, v_prev, v_nom, dq, ddq)
@@ -351,6 +362,29 @@ def _cycle_function(kin: Kinematics, n_hazards: int, n_active: int, active: np.n
     )
 
 
+def filter_rows(
+    kinematics: Kinematics,
+    scene: SceneGeometry,
+    position_uncertainty_m: float,
+    target_conductor: int = -1,
+    config: SafetyConfig | None = None,
+) -> ClearanceRows:
+    """The clearance rows the filter keeps, each with its requirement: the conductive arm against
+    energized conductors at MAD + position uncertainty + `clearance_margin_m`, everything against
+    obstacles, the ground and other conductors at `contact_margin_m`, the arm's links apart at
+    `self_margin_m` (also what the start-pose planner keeps, `safety.transfer`)."""
+    cfg = config or SafetyConfig()
+    return ClearanceRows(
+        kinematics,
+        scene,
+        clearance_m=scene.clearance_m + position_uncertainty_m + cfg.clearance_margin_m,
+        contact_margin_m=cfg.contact_margin_m,
+        target_conductor=target_conductor,
+        position_uncertainty_m=position_uncertainty_m,
+        self_margin_m=cfg.self_margin_m,
+    )
+
+
 class SafetyFilter:
     """Allocate once (`__init__`), then `filter` every cycle."""
 
@@ -364,17 +398,10 @@ class SafetyFilter:
         config: SafetyConfig | None = None,
     ) -> None:
         self.cfg = cfg = config or SafetyConfig()
-        if not cfg.tracking_error_m < min(cfg.clearance_margin_m, cfg.contact_margin_m):
+        if not cfg.tracking_error_m < min(cfg.clearance_margin_m, cfg.contact_margin_m, cfg.self_margin_m):
             raise ValueError("the filter's margins must exceed the tracking budget the monitor keeps")
         self.clearance_required_m = scene.clearance_m + position_uncertainty_m + cfg.clearance_margin_m
-        self.rows = ClearanceRows(
-            kinematics,
-            scene,
-            clearance_m=self.clearance_required_m,
-            contact_margin_m=cfg.contact_margin_m,
-            target_conductor=target_conductor,
-            position_uncertainty_m=position_uncertainty_m,
-        )
+        self.rows = filter_rows(kinematics, scene, position_uncertainty_m, target_conductor, cfg)
         self._act = np.flatnonzero(self.rows.active)
         h = scene.n_conductors + len(scene.obstacle_names)
         self._cycle = CompiledFunction(_cycle_function(kinematics, h, len(self._act), self._act, cfg))

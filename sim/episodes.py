@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
 from hotstick.core.scenario import Episode, Scenario, ScenarioError, load_scenario, parse_scenario
-from hotstick.sim.families import FAMILIES, EpisodeSampler, family_scene
+from hotstick.sim.families import FAMILIES, START_KINDS, EpisodeSampler, family_scene
 
 MODES = ("single", "random", "episodes")
 
@@ -87,12 +88,16 @@ class RandomTargets(_Stateless):
 
 
 class FamilyEpisodes:
-    """Scenes drawn from a family's envelope, a new one every `scene_every` episodes."""
+    """Scenes drawn from a family's envelope, a new one every `scene_every` episodes, the arm starting
+    from the `start` envelope (`sim.families.StartEnvelope`; the same seed gives the same scenes and
+    targets for every start kind)."""
 
-    def __init__(self, family: str, scene_every: int = 10) -> None:
+    def __init__(self, family: str, scene_every: int = 10, start: str = "ready") -> None:
         if family not in FAMILIES:
             raise ValueError(f"family = {family!r}: must be one of {', '.join(FAMILIES)}")
-        self.family, self.scene_every = family, scene_every
+        if start not in START_KINDS:
+            raise ValueError(f"start = {start!r}: must be one of {', '.join(START_KINDS)}")
+        self.family, self.scene_every, self.start = family, scene_every, start
         self._count = 0
         self._sampler: EpisodeSampler | None = None
 
@@ -100,7 +105,7 @@ class FamilyEpisodes:
         g = _gen(rng)
         while True:
             if self._sampler is None or self._count % self.scene_every == 0:
-                self._sampler = EpisodeSampler(family_scene(self.family, g), self.family)
+                self._sampler = EpisodeSampler(family_scene(self.family, g), self.family, self.start)
             self._count += 1
             got = self._sampler.sample_episode(g)
             if got is not None:
@@ -115,7 +120,9 @@ class FamilyEpisodes:
     def load_state(self, state: dict[str, Any]) -> None:
         self._count = int(state["count"])
         scene = state["scene"]
-        self._sampler = None if scene is None else EpisodeSampler(parse_scenario(scene, "checkpoint"), self.family)
+        self._sampler = (
+            None if scene is None else EpisodeSampler(parse_scenario(scene, "checkpoint"), self.family, self.start)
+        )
 
 
 def episode_source(scenarios: str | Path | Scenario, mode: str, episode_index: int = 0) -> EpisodeSource:
@@ -153,6 +160,24 @@ def scenario_from_arg(arg: str | Path) -> Scenario:
     if str(arg) in FAMILIES or (SCENARIO_DIR / f"{arg}.json").exists():
         return default_scenario(str(arg))
     raise ScenarioError(str(arg), "", str(arg), "no such file, shipped scenario or family")
+
+
+def with_starts(scenario: Scenario, start: str, seed: int = 0) -> Scenario:
+    """The scenario with each episode's start drawn again from the `start` envelope (`ready`,
+    `stowed` or `any`) in its scene, free of contact and clearance; targets kept. RuntimeError when
+    no such start is found for an episode."""
+    if start not in START_KINDS:
+        raise ValueError(f"start = {start!r}: must be one of {', '.join(START_KINDS)}")
+    family = "liveline" if scenario.conductors else "paper"
+    sampler = EpisodeSampler(scenario, family, start)
+    rng = np.random.default_rng(seed)
+    episodes = []
+    for k, ep in enumerate(scenario.episodes):
+        q0 = sampler.sample_start(rng, tries=2000, kind=start)
+        if q0 is None:
+            raise RuntimeError(f"{scenario.name} episode {k}: no {start} start free of contact and clearance found")
+        episodes.append(dataclasses.replace(ep, q0_rad=q0))
+    return dataclasses.replace(scenario, episodes=tuple(episodes))
 
 
 def shipped_scenarios() -> list[Path]:

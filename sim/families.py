@@ -74,6 +74,39 @@ class PaperEnvelope:
     target_obstacle_gap_m: float = 0.15
 
 
+@dataclass(frozen=True)
+class StartEnvelope:
+    """Where an episode's arm starts, for either family: `ready` (near the ready pose, the starts
+    the shipped policies were trained from), `stowed` (folded low, facing away from the work) or `any`
+    (uniform over the joint range). Every start is free of contact and clearance; uniform in each
+    range unless said."""
+
+    ready_centre_rad: tuple[float, ...] = tuple(HOME_Q_RAD.tolist())
+    """Upper arm up, forearm toward +x, tool up (`core.robot.HOME_Q_RAD`)."""
+    ready_spread_rad: tuple[float, ...] = (0.35, 0.25, 0.3, 0.4, 0.4, 0.5)
+    """Half-widths around the centre, per joint."""
+    stowed_base_yaw_rad: tuple[float, float] = (-1.2217, 1.2217)
+    """Base joint within 70 deg of facing -x (at 0 the arm stretches along -x, away from the work)."""
+    stowed_shoulder_rad: tuple[float, float] = (-1.5, -0.7)
+    """Upper arm raised 40-86 deg, leaning away from the work."""
+    stowed_elbow_rad: tuple[float, float] = (2.0, 2.7)
+    """Forearm folded back down along the upper arm."""
+    stowed_wrist_1_rad: tuple[float, float] = (-2.8, -0.3)
+    stowed_wrist_2_rad: tuple[float, float] = (-3.1416, 3.1416)
+    stowed_wrist_3_rad: tuple[float, float] = (-3.1416, 3.1416)
+    any_rad: tuple[float, float] = (-2 * np.pi, 2 * np.pi)
+    """Every joint's whole range (UR10 datasheet: +-360 deg)."""
+    moved_start_margin_m: float = 0.04
+    """Gap a `stowed` or `any` start keeps to obstacles, the ground and the arm's own links: more than
+    the safety monitor's 30 mm threshold, which refuses every motion from a pose already inside it."""
+
+
+START_KINDS = ("ready", "stowed", "any")
+EPISODE_S = {"ready": 10.0, "stowed": 20.0, "any": 30.0}
+"""Simulated seconds an episode from each start kind may last: the policy's 10 s, and for a start
+outside the ready envelope the time its transfer takes at half speed (a stowed arm turns its base by
+up to 250 deg; an arbitrary one may also unwind a wrist by a revolution)."""
+STARTS = StartEnvelope()
 LIVELINE = LiveLineEnvelope()
 PAPER = PaperEnvelope()
 FAMILIES = ("paper", "liveline")
@@ -183,10 +216,12 @@ def paper_scene(rng: np.random.Generator, env: PaperEnvelope = PAPER, name: str 
 class EpisodeSampler:
     """Draws reachable targets and free start configurations in one scene."""
 
-    def __init__(self, scenario: Scenario, family: str) -> None:
+    def __init__(self, scenario: Scenario, family: str, start: str = "ready") -> None:
         if family not in FAMILIES:
             raise ValueError(f"family = {family!r}: must be one of {', '.join(FAMILIES)}")
-        self.scenario, self.family = scenario, family
+        if start not in START_KINDS:
+            raise ValueError(f"start = {start!r}: must be one of {', '.join(START_KINDS)}")
+        self.scenario, self.family, self.start = scenario, family, start
         self.kin = Kinematics(RobotDescription(tool=scenario.tool))
         self.scene = SceneGeometry.from_scenario(scenario)
         self.obs = ObservationBuilder(self.kin, self.scene)
@@ -196,28 +231,53 @@ class EpisodeSampler:
         self._self_pairs = (np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs]))
         self._radii = np.array([c.radius_m for c in self.kin.capsules])
 
-    def config_ok(self, q: np.ndarray, target_conductor: int, *, at_goal: bool) -> bool:
-        """Clearance and contact hold at q (the tool may touch its target conductor at the goal)."""
+    def config_ok(
+        self, q: np.ndarray, target_conductor: int, *, at_goal: bool, contact_margin_m: float = CONTACT_MARGIN_M
+    ) -> bool:
+        """Clearance and contact hold at q (the tool may touch its target conductor at the goal), with
+        `contact_margin_m` to obstacles, the ground and the arm's own links."""
         _, clear = self.obs.build(q, np.zeros(N_JOINTS), np.zeros(3), target_conductor)
         if np.min(clear.conductor_margin_m) < self.required_margin_m:
             return False
         gaps = clear.obstacle_distance_m
-        if np.min(gaps[:N_ARM]) < CONTACT_MARGIN_M:
+        if np.min(gaps[:N_ARM]) < contact_margin_m:
             return False
         segs = self.kin.segments(q)
         a, b = self._self_pairs
         self_gaps = segment_pair_distances(segs[a], self._radii[a], segs[b], self._radii[b]).distance_m.diagonal()
-        if np.min(self_gaps) < CONTACT_MARGIN_M:
+        if np.min(self_gaps) < contact_margin_m:
             return False  # the arm touching itself
-        return not gaps[N_ARM] < (CONTACT_MARGIN_M if at_goal else 2 * CONTACT_MARGIN_M)
+        return not gaps[N_ARM] < (contact_margin_m if at_goal else 2 * contact_margin_m)
 
-    def sample_start(self, rng: np.random.Generator, tries: int = 200) -> np.ndarray | None:
-        """A start configuration near the folded home pose, free of contact and clearance."""
+    def sample_start(self, rng: np.random.Generator, tries: int = 200, kind: str = "ready") -> np.ndarray | None:
+        """A start configuration of the `kind` envelope (`StartEnvelope`), free of contact and clearance."""
+        env = STARTS
         for _ in range(tries):
-            q = HOME_Q_RAD + rng.uniform(-1, 1, N_JOINTS) * np.array([0.35, 0.25, 0.3, 0.4, 0.4, 0.5])
-            if self.config_ok(q, -1, at_goal=False):
+            if kind == "ready":
+                q = np.array(env.ready_centre_rad) + rng.uniform(-1, 1, N_JOINTS) * np.array(env.ready_spread_rad)
+            elif kind == "stowed":
+                ranges = (
+                    env.stowed_base_yaw_rad,
+                    env.stowed_shoulder_rad,
+                    env.stowed_elbow_rad,
+                    env.stowed_wrist_1_rad,
+                    env.stowed_wrist_2_rad,
+                    env.stowed_wrist_3_rad,
+                )
+                q = np.array([rng.uniform(*r) for r in ranges])
+            else:
+                q = rng.uniform(*env.any_rad, N_JOINTS)
+            margin = CONTACT_MARGIN_M if kind == "ready" else env.moved_start_margin_m
+            if self.config_ok(q, -1, at_goal=False, contact_margin_m=margin):
                 return q
         return None
+
+    def _start_rng(self, target: np.ndarray, q_ready: np.ndarray) -> np.random.Generator:
+        """The generator of a `stowed` or `any` start: seeded by the episode's target and ready start,
+        not drawn from the episode stream, so the same seed gives the same scenes and targets whatever
+        the start kind (start kinds compare on paired episodes)."""
+        words = np.frombuffer(np.concatenate([target, q_ready]).astype(np.float64).tobytes(), np.uint32)
+        return np.random.default_rng(words.tolist())
 
     def goal_configuration(self, episode: Episode, rng: np.random.Generator, tries: int = 20) -> np.ndarray | None:
         """A configuration that reaches the episode's target with clearance (None if none found)."""
@@ -262,6 +322,10 @@ class EpisodeSampler:
             q0 = self.sample_start(rng)
             if q0 is None:
                 continue
+            if self.start != "ready":
+                q0 = self.sample_start(self._start_rng(target, q0), tries=2000, kind=self.start)
+                if q0 is None:
+                    continue
             return Episode(target, q0, region_of(target), tc_name), witness
         return None
 
@@ -329,14 +393,16 @@ def generate(
     name: str | None = None,
     voltage_kv: float | None = None,
     max_scene_tries: int = 20,
+    start: str = "ready",
 ) -> Scenario:
-    """A scenario file's content: one scene of the family with `n_episodes` proven episodes."""
+    """A scenario file's content: one scene of the family with `n_episodes` proven episodes, their
+    arms starting from the `start` envelope."""
     if n_episodes < 1:
         raise ValueError(f"n = {n_episodes}: a scenario needs at least one episode")
     rng = np.random.default_rng(seed)
     for _ in range(max_scene_tries):
         scene = family_scene(family, rng, name=name or f"{family}-s{seed}", voltage_kv=voltage_kv)
-        sampler = EpisodeSampler(scene, family)
+        sampler = EpisodeSampler(scene, family, start)
         episodes = []
         misses = 0
         while len(episodes) < n_episodes and misses < 5:
@@ -353,8 +419,18 @@ def generate(
 
 
 def envelope_dict(family: str) -> dict:
-    """The family's envelope as plain data."""
-    return asdict(LIVELINE if family == "liveline" else PAPER)
+    """The family's envelope as plain data, with the start envelopes under `starts`."""
+    return {**asdict(LIVELINE if family == "liveline" else PAPER), "starts": asdict(STARTS)}
 
 
-__all__ = ["FAMILIES", "LIVELINE", "PAPER", "SCHEMA_ID", "EpisodeSampler", "family_scene", "generate"]
+__all__ = [
+    "FAMILIES",
+    "LIVELINE",
+    "PAPER",
+    "SCHEMA_ID",
+    "STARTS",
+    "START_KINDS",
+    "EpisodeSampler",
+    "family_scene",
+    "generate",
+]

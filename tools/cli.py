@@ -65,6 +65,8 @@ class ScenariosGenerate:
     """Number of episodes (each proven reachable with clearance)."""
     voltage_kv: float | None = None
     """Fix the voltage class (liveline: 10, 20 or 35); drawn from the envelope when not given."""
+    start: Literal["ready", "stowed", "any"] = "ready"
+    """The start envelope the episodes' arms start from (`hotstick scenarios envelope`)."""
     name: str | None = None
     """Scenario name (default: FAMILY-sSEED)."""
 
@@ -74,11 +76,11 @@ class ScenariosGenerate:
 
         if self.n < 1:
             return _err(f"--n {self.n}: at least one episode")
-        sc = generate(self.family, self.seed, self.n, name=self.name, voltage_kv=self.voltage_kv)
+        sc = generate(self.family, self.seed, self.n, name=self.name, voltage_kv=self.voltage_kv, start=self.start)
         save_scenario(sc, self.out)
         print(
             f"wrote {self.out}: {self.family}, {sc.voltage_kv:g} kV, clearance {sc.clearance_m:.2f} m, "
-            f"{len(sc.episodes)} episodes"
+            f"{len(sc.episodes)} episodes starting {self.start}"
         )
         return 0
 
@@ -141,17 +143,21 @@ class Render:
     width: int = 640
     height: int = 480
     seed: int = 0
+    start: Literal["ready", "stowed", "any"] | None = None
+    """Draw the episode's start again from this envelope (default: the scenario's own)."""
 
     def run(self) -> int:
         import numpy as np
 
         from hotstick.core.robot import N_JOINTS
-        from hotstick.sim.episodes import FixedEpisode, scenario_from_arg
+        from hotstick.sim.episodes import FixedEpisode, scenario_from_arg, with_starts
         from hotstick.sim.render import render_episode
         from hotstick.sim.scripted import ScriptedReach
         from hotstick.sim.task import TaskConfig, make_env
 
         scenario = scenario_from_arg(self.scenario)
+        if self.start is not None:
+            scenario = with_starts(scenario, self.start, seed=self.seed)
         env = make_env(FixedEpisode(scenario, self.episode), TaskConfig(), seed=self.seed)
 
         def factory(task):
@@ -196,6 +202,9 @@ class Eval:
     """Which actor of a DDPG checkpoint runs: the one its run deploys (`deployed_actor` in its config),
     the online actor, or its Polyak-averaged target. Checkpoints only: an artifact holds one."""
     quiet: bool = False
+    start: Literal["ready", "stowed", "any"] | None = None
+    """Where the arm starts: for a family, its start envelope (default ready); for a scenario file,
+    each episode's start drawn again from that envelope (default: the file's own starts)."""
 
     def run(self) -> int:
         from hotstick.tools.train_cmd import eval_main
@@ -210,6 +219,7 @@ class Eval:
             safety=self.safety == "on",
             episode=self.episode,
             actor=None if self.actor == "recorded" else self.actor,
+            start=self.start,
         )
 
 
@@ -303,6 +313,8 @@ class VerifySafety:
     episodes: int = 200
     scenarios: tuple[Literal["paper", "liveline"], ...] = ("paper", "liveline")
     """Families whose envelopes the scenes are drawn from (split evenly)."""
+    starts: tuple[Literal["ready", "stowed", "any"], ...] = ("ready",)
+    """Start envelopes the arms start from (split evenly); the trained policy starts with its transfer."""
     seed: int = 0
     duration_s: float = 2.0
     """Length of each episode."""
@@ -323,12 +335,14 @@ class VerifySafety:
         from hotstick.tools.verify_cmd import replay_main, verify_main
 
         if self.replay is not None:
-            return replay_main(self.replay, self.scenarios, self.seed, self.duration_s, self.policy, self.trace)
+            return replay_main(
+                self.replay, self.scenarios, self.seed, self.duration_s, self.policy, self.trace, self.starts
+            )
         if self.trace is not None:
             print("error: --trace goes with --replay CHUNK:EPISODE", file=sys.stderr)
             return 2
         return verify_main(
-            self.episodes, self.scenarios, self.seed, self.duration_s, self.policy, self.json, self.workers
+            self.episodes, self.scenarios, self.seed, self.duration_s, self.policy, self.json, self.workers, self.starts
         )
 
 
@@ -344,8 +358,9 @@ class Hil:
     """Episode indices of the scenario to run."""
     all_episodes: bool = False
     """Run every episode the scenario file lists (instead of --episodes)."""
-    duration_s: float = 10.0
-    """Per episode (an episode also ends at the target or at a completed stop)."""
+    duration_s: float | None = None
+    """Simulated seconds per episode at most (it also ends at the target or at a completed stop);
+    default 10 s from the ready envelope, 30 s from any other start (its transfer first)."""
     cycle_hz: float = 100.0
     """Control cycle rate, Hz (classic CAN at 1 Mbit/s carries up to 250 Hz; docs/hil.md)."""
     mode: Literal["lockstep", "realtime"] = "lockstep"
@@ -357,6 +372,8 @@ class Hil:
     """Realtime: the simulated arm in its own process, on python-can's udp_multicast bus over loopback
     (one interpreter each, as on a real bus); off: both in this process on the virtual bus. auto: on
     in realtime without a fault plan (fault plans reach into the arm), off otherwise."""
+    start: Literal["ready", "stowed", "any"] | None = None
+    """Draw each episode's start again from this envelope in its scene (default: the file's own)."""
     rt_priority: int = 50
     """Realtime: SCHED_FIFO priority (1-99) of the controller and the simulated arm, as a controller
     on a real-time kernel runs; 0 leaves the scheduler alone. Without the permission the run goes on
@@ -367,9 +384,11 @@ class Hil:
         from hotstick.deploy.shipped import shipped_policy
         from hotstick.harness.faults import FaultPlanError, load_plan
         from hotstick.harness.hil import hil
-        from hotstick.sim.episodes import scenario_from_arg
+        from hotstick.sim.episodes import scenario_from_arg, with_starts
 
         sc = scenario_from_arg(self.scenario)
+        if self.start is not None:
+            sc = with_starts(sc, self.start)
         episodes = list(range(len(sc.episodes))) if self.all_episodes else list(self.episodes)
         bad = [k for k in episodes if not 0 <= k < len(sc.episodes)]
         if bad:
@@ -466,8 +485,9 @@ class Demo:
     """How many of the scenario's episodes to run (the first is rendered)."""
     policy: Path | None = None
     """An ONNX policy to run instead of the shipped liveline one."""
-    duration_s: float = 10.0
-    """Simulated seconds per episode at most."""
+    duration_s: float | None = None
+    """Simulated seconds per episode at most (default: 10 s from the ready envelope, 30 s from any
+    other start)."""
     cycle_hz: float = 100.0
     """Control cycle rate, Hz."""
     seed: int = 0

@@ -167,6 +167,7 @@ def eval_main(
     safety: bool = False,
     episode: int | None = None,
     actor: str | None = None,
+    start: str | None = None,
 ) -> int:
     from rich.console import Console
 
@@ -186,6 +187,7 @@ def eval_main(
                 safety=safety,
                 episode=episode,
                 actor=actor,
+                start=start,
                 progress=None if quiet else lambda k: status.update(f"evaluating: {k}/{episodes}"),
             )
     except CheckpointError as exc:

@@ -21,6 +21,7 @@ def verify_main(
     policy: Path | None,
     json_out: Path | None,
     workers: int = 1,
+    starts: tuple[str, ...] = ("ready",),
 ) -> int:
     t0 = time.time()
     start: list[int] = []
@@ -40,7 +41,9 @@ def verify_main(
 
     parts = json_out.with_name(json_out.name + ".parts") if json_out else None
     try:
-        r = verify(episodes, families, seed, duration_s, policy, progress, workers=workers, parts_dir=parts)
+        r = verify(
+            episodes, families, seed, duration_s, policy, progress, workers=workers, parts_dir=parts, starts=starts
+        )
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -61,6 +64,12 @@ def verify_main(
             f"{v['collisions']:>4}  limits {v['limit_violations']:>4}  min clearance "
             f"{(v['min_clearance_m'] if v['min_clearance_m'] is not None else float('nan')):+.3f} m"
         )
+    if len(r["per_start"]) > 1:
+        for k, v in r["per_start"].items():
+            print(
+                f"  from {k:<7} episodes {v['episodes']:>5}  clearance {v['clearance_violations']:>4}  collisions "
+                f"{v['collisions']:>4}  limits {v['limit_violations']:>4}"
+            )
     if r["failure_rate_upper_95"] is not None:
         print(
             f"no failure: per-episode failure probability below {r['failure_rate_upper_95']:.2e} (95 %, rule of three)"
@@ -81,7 +90,13 @@ def verify_main(
 
 
 def replay_main(
-    spec: str, families: tuple[str, ...], seed: int, duration_s: float, policy: Path | None, trace_out: Path | None
+    spec: str,
+    families: tuple[str, ...],
+    seed: int,
+    duration_s: float,
+    policy: Path | None,
+    trace_out: Path | None,
+    starts: tuple[str, ...] = ("ready",),
 ) -> int:
     """`verify-safety --replay CHUNK:EPISODE [--trace out.csv]`: one episode of a verification again,
     with the same families, seed, duration and policy, and its trace per physics step."""
@@ -93,7 +108,7 @@ def replay_main(
         )
         return 2
     try:
-        kind, c, trace = replay(chunk, episode, families, seed, duration_s, policy)
+        kind, c, trace = replay(chunk, episode, families, seed, duration_s, policy, starts=starts)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

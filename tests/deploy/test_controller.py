@@ -127,3 +127,48 @@ def test_lost_feedback_stops_the_arm_and_it_keeps_braking_from_its_setpoints(rig
     assert ctl.stops[0].cycle == 12
     assert ctl.state == ControllerState.FAULT
     assert arm.clearance_violations == arm.collisions == arm.limit_violations == 0
+
+
+@pytest.fixture
+def stowed_rig(policy_path):
+    """As `rig`, with episode 2 of the default scenario: its arm starts stowed."""
+    channel = f"ctl-{uuid.uuid4().hex[:8]}"
+    ep = SCENARIO.episodes[2]
+    with SimulatedArm(SCENARIO, ep.q0_rad, channel=channel, cycle_s=CYCLE_S, mode="lockstep") as arm:
+        arm.set_target_conductor(ep.target_conductor, ep.target_xyz)
+        with CanMaster(channel=channel) as master:
+            yield Controller(SCENARIO, ep, OnnxPolicy(policy_path), master, cycle_s=CYCLE_S), arm
+
+
+def test_from_a_stowed_start_the_controller_transfers_to_the_ready_envelope_then_the_policy_drives(stowed_rig):
+    from hotstick.safety.transfer import in_ready_envelope
+
+    ctl, arm = stowed_rig
+    assert not in_ready_envelope(SCENARIO.episodes[2].q0_rad)
+    ctl.run(12.0)
+    tel = ctl.telemetry.columns()
+    assert ctl.plan.status.value == "ok" and ctl.handoff_cycle is not None
+    k = ctl.handoff_cycle
+    assert tel["transfer"][:k].all() and not tel["transfer"][k:].any()
+    assert not tel["policy_tick"][:k].any() and tel["policy_tick"][k]  # the policy's first tick at the handoff
+    assert in_ready_envelope(tel["q_rad"][k])
+    assert arm.clearance_violations == arm.collisions == arm.limit_violations == 0
+
+
+def test_a_start_in_contact_is_refused_before_anything_moves(policy_path):
+    import dataclasses
+
+    channel = f"ctl-{uuid.uuid4().hex[:8]}"
+    q0 = SCENARIO.episodes[0].q0_rad.copy()
+    q0[1] = 0.3  # the upper arm down through the ground
+    ep = dataclasses.replace(SCENARIO.episodes[0], q0_rad=q0)
+    with (
+        SimulatedArm(SCENARIO, q0, channel=channel, cycle_s=CYCLE_S, mode="lockstep") as arm,
+        CanMaster(channel=channel) as master,
+    ):
+        ctl = Controller(SCENARIO, ep, OnnxPolicy(policy_path), master, cycle_s=CYCLE_S)
+        ctl.run(1.0)
+        assert ctl.state == ControllerState.FAULT and ctl.stops[0].cause.startswith("start refused: ")
+        assert "ground" in ctl.stops[0].cause
+        assert not ctl.telemetry.t_s  # no cycle ran
+        assert all(d.state != cia402.State.OPERATION_ENABLED for d in arm.drives)

@@ -41,9 +41,11 @@ def test_export_is_checked_carries_metadata_and_matches_torch(tmp_path, recorded
         "hotstick.code_version",
         "hotstick.weights_sha256",
         "hotstick.joint_limits",
+        "hotstick.trained_from",
     ):
         assert key in meta, key
     assert json.loads(meta["hotstick.observation_layout"]) == LAYOUT.to_dict()
+    assert json.loads(meta["hotstick.trained_from"])["start"] == "ready"  # a config that does not say
     assert meta["hotstick.weights_sha256"] == weights_sha256(model) == report.weights_sha256
     assert report.max_abs_diff_rad_s <= 1e-5 and report.n_parity > len(recorded)
     # Batch dimension is dynamic; scaling and clipping are inside the graph.

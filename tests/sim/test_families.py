@@ -66,3 +66,36 @@ def test_generation_is_deterministic_and_valid():
     assert a.to_dict() == b.to_dict()
     parse_scenario(a.to_dict())  # what it writes passes the validator
     assert generate("liveline", 6, 4).to_dict() != a.to_dict()
+
+
+@pytest.mark.parametrize("family", ["paper", "liveline"])
+def test_each_start_kind_is_drawn_inside_its_envelope_free_of_contact_and_clearance(family):
+    from hotstick.sim.families import STARTS
+
+    rng = np.random.default_rng(7)
+    sampler = EpisodeSampler(family_scene(family, rng), family)
+    for kind in ("ready", "stowed", "any"):
+        q = sampler.sample_start(rng, tries=2000, kind=kind)
+        assert q is not None, kind
+        margin = 0.02 if kind == "ready" else STARTS.moved_start_margin_m
+        assert sampler.config_ok(q, -1, at_goal=False, contact_margin_m=margin)
+        if kind == "ready":
+            assert np.all(np.abs(q - np.array(STARTS.ready_centre_rad)) <= np.array(STARTS.ready_spread_rad))
+        elif kind == "stowed":
+            assert abs(q[0]) <= STARTS.stowed_base_yaw_rad[1]  # within 70 deg of facing -x
+            assert STARTS.stowed_elbow_rad[0] <= q[2] <= STARTS.stowed_elbow_rad[1]  # folded
+        else:
+            assert np.all(np.abs(q) <= 2 * np.pi)
+
+
+def test_the_same_seed_gives_the_same_scenes_and_targets_for_every_start_kind():
+    from hotstick.sim.episodes import FamilyEpisodes
+
+    draws = {}
+    for kind in ("ready", "stowed", "any"):
+        src = FamilyEpisodes("liveline", start=kind)
+        draws[kind] = [src.next(np.random.RandomState(s)) for s in range(3)]
+    for k in range(3):
+        targets = {tuple(np.round(draws[kind][k][1].target_xyz, 12)) for kind in draws}
+        assert len(targets) == 1
+        assert not np.allclose(draws["ready"][k][1].q0_rad, draws["stowed"][k][1].q0_rad)

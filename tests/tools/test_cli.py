@@ -119,3 +119,21 @@ def test_bench_subcommands_reach_their_scripts(capsys):
     assert "1 thread / 2 threads:" in capsys.readouterr().out
     assert main(["bench", "policy", "--calls", "20", "--blocks", "1"]) == 0
     assert "torch eager / onnxruntime:" in capsys.readouterr().out
+
+
+def test_generate_and_eval_take_a_start_kind(tmp_path, capsys):
+    from hotstick.deploy.shipped import shipped_policy
+    from hotstick.safety.transfer import in_ready_envelope
+
+    out = tmp_path / "stowed.json"
+    args = ["scenarios", "generate", "--family", "paper", "--seed", "3", "--n", "2", "--start", "stowed"]
+    assert main([*args, "--out", str(out)]) == 0
+    sc = load_scenario(out)
+    assert not any(in_ready_envelope(ep.q0_rad) for ep in sc.episodes)
+    report = tmp_path / "eval.json"
+    args = ["eval", "--policy", str(shipped_policy("paper")), "--scenarios", "paper", "--episodes", "2"]
+    assert main([*args, "--start", "stowed", "--seed", "30000", "--quiet", "--json", str(report)]) == 0
+    r = json.loads(report.read_text())
+    assert r["start"] == "stowed" and r["episode_time_limit_s"] == 20.0
+    assert sum(r["starts"].values()) == 2 and "in ready envelope" not in r["starts"]
+    assert "stowed starts" in capsys.readouterr().out

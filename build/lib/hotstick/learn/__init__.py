@@ -1,1 +1,0 @@
-"""Replay (SumTree, prioritized and uniform), agents (PER-DDPG, DDPG, DQN), training, evaluation, export."""

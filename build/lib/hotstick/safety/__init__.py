@@ -1,1 +1,0 @@
-"""Clearance constraints, the OSQP safety filter, Ruckig smoothing and the independent monitor."""

@@ -1,0 +1,101 @@
+"""The planned transfer from a start outside the ready envelope: refusals, the plan, its following."""
+
+import numpy as np
+import pytest
+
+from hotstick.core.kinematics import Kinematics
+from hotstick.core.robot import DQ_MAX_RAD_S, RobotDescription
+from hotstick.core.scene import SceneGeometry
+from hotstick.safety.filter import SafetyConfig, filter_rows
+from hotstick.safety.transfer import (
+    READY_Q_RAD,
+    READY_SPREAD_RAD,
+    JointSpacePlanner,
+    PlanStatus,
+    Transfer,
+    in_ready_envelope,
+    policy_view,
+    ready_copy_near,
+    start_problem,
+    wound_past_a_fold,
+)
+from hotstick.sim.episodes import default_scenario
+from hotstick.sim.families import EpisodeSampler
+
+SCENARIO = default_scenario("liveline")
+
+
+@pytest.fixture(scope="module")
+def planner():
+    kin = Kinematics(RobotDescription(tool=SCENARIO.tool))
+    scene = SceneGeometry.from_scenario(SCENARIO)
+    rows = filter_rows(kin, scene, SCENARIO.position_uncertainty_m, scene.conductor_index("A"), SafetyConfig())
+    return JointSpacePlanner(rows)
+
+
+def _stowed(n: int, seed: int = 0) -> list[np.ndarray]:
+    sampler = EpisodeSampler(SCENARIO, "liveline", "stowed")
+    rng = np.random.default_rng(seed)
+    return [sampler.sample_start(rng, tries=2000, kind="stowed") for _ in range(n)]
+
+
+def test_a_start_in_contact_or_outside_the_range_is_refused_by_name(planner):
+    q = READY_Q_RAD.copy()
+    q[1] = 0.3  # the upper arm pointing down: the elbow in the ground
+    problem = start_problem(planner.rows, q)
+    assert problem is not None and "ground" in problem and "in contact" in problem
+    q = READY_Q_RAD.copy()
+    q[3] = 7.0
+    assert start_problem(planner.rows, q).startswith("wrist_1 = 7.000 rad: outside the joint range")
+    assert start_problem(planner.rows, np.full(6, np.nan)).startswith("q0_rad = ")
+    assert start_problem(planner.rows, _stowed(1)[0]) is None
+
+
+def test_a_ready_start_needs_no_transfer_and_the_policy_sees_it_unchanged(planner):
+    q = READY_Q_RAD + 0.9 * READY_SPREAD_RAD
+    plan = planner.plan(q)
+    assert plan.status == PlanStatus.IN_ENVELOPE and plan.ok
+    np.testing.assert_array_equal(policy_view(q), q)  # bit for bit: nothing the policy knew changes
+    turned = q.copy()
+    turned[5] += 2 * np.pi  # wrist 3 a revolution on: the same arm
+    assert in_ready_envelope(turned)
+    np.testing.assert_allclose(policy_view(turned), q, atol=1e-12)
+
+
+def test_the_handoff_copy_stays_on_the_elbow_and_wrists_side_of_their_folds():
+    q = READY_Q_RAD.copy()
+    q[4] = -2.4  # wrist 2 on the other side of 0, inside (-pi, pi): its copy is the ready one
+    assert ready_copy_near(q)[4] == READY_Q_RAD[4]
+    q[4] = -4.0  # between -3pi and -pi: the copy a revolution down
+    assert ready_copy_near(q)[4] == pytest.approx(READY_Q_RAD[4] - 2 * np.pi)
+    q[4] = 4.0  # between pi and 3pi: no copy inside the joint range
+    assert wound_past_a_fold(q) is not None and wound_past_a_fold(READY_Q_RAD) is None
+
+
+def test_stowed_starts_get_a_clear_path_into_the_ready_envelope(planner):
+    plans = [planner.plan(q) for q in _stowed(6, seed=1)]
+    assert sum(p.status == PlanStatus.OK for p in plans) >= 5
+    for p in plans:
+        if p.status != PlanStatus.OK:
+            continue
+        assert in_ready_envelope(p.waypoints_rad[-1])
+        # Every segment clear, checked again at a finer step than the planner's own.
+        planner._need = planner._needs_between(p.waypoints_rad[0], p.waypoints_rad[-1])
+        for a, b in zip(p.waypoints_rad[:-1], p.waypoints_rad[1:], strict=True):
+            for f in np.linspace(0, 1, 40):
+                d = planner._distances(a + f * (b - a))
+                assert np.all(d >= planner._need - 1e-9)
+
+
+def test_the_follower_reaches_the_handoff_at_its_speed_and_then_hands_over(planner):
+    plan = next(p for p in (planner.plan(q) for q in _stowed(4, seed=2)) if p.status == PlanStatus.OK)
+    follow = Transfer(plan)
+    q = plan.waypoints_rad[0].copy()
+    dt, steps = 0.01, 0
+    while (v := follow.command(q)) is not None:
+        assert np.all(np.abs(v) <= follow.cfg.speed_fraction * DQ_MAX_RAD_S + 1e-9)
+        q = q + v * dt  # an arm that follows its command exactly
+        steps += 1
+        assert steps < 10_000
+    assert np.max(np.abs(q - plan.waypoints_rad[-1])) < follow.cfg.arrive_rad
+    assert follow.command(q) is None and follow.done
