@@ -54,6 +54,8 @@ EMCY_POSITION_LIMIT = 0x8612  # "software position limit" (manufacturer use of t
 EMCY_HEARTBEAT = 0x8130
 REST_RAD_S = 1e-2
 """Every joint slower than this: the arm is at rest (reports, fault reaction times, settling)."""
+EMCY_HISTORY = 4
+"""Entries of the pre-defined error field (0x1003): the drive's last EMCY codes, newest first."""
 SYNC_GRACE = 1.5
 """Realtime: periods the drives wait for a SYNC before their own clock starts the cycle."""
 
@@ -84,6 +86,28 @@ class Drive:
         self.following_window_rad = counts_to_rad(od[0x6065].default)
         self.quick_stop_decel = counts_to_rad(od[0x6085].default)  # rad/s^2
         self.limit_flag = False
+        self.emcy_history_from = 0
+        """EMCY codes before this index are cleared from the pre-defined error field (0x1003)."""
+        self.mode = int(od[0x6060].default)
+        """Modes of operation (0x6060, shown in 0x6061): only cyclic synchronous position (8) moves."""
+
+    def apply_controlword(self, controlword: int, q_rad: float) -> None:
+        """A controlword takes effect: the CiA 402 transition, holding the position on enabling."""
+        before = self.state
+        self.state = cia402.next_state(self.state, controlword)
+        if self.state == cia402.State.OPERATION_ENABLED:
+            if before != cia402.State.OPERATION_ENABLED:
+                self.prev_target_counts = rad_to_counts(q_rad)  # no jump on enabling
+                self.target_counts = self.prev_target_counts  # hold until a target arrives
+        else:
+            self.target_counts = None
+        if before == cia402.State.FAULT and self.state != cia402.State.FAULT:
+            self.error_code = 0  # a fault reset clears 0x603F
+        self.node.data_store.setdefault(0x6040, {})[0] = controlword.to_bytes(2, "little")
+
+    def error_register(self) -> int:
+        """0x1001: bit 0 (generic error) while the drive is in FAULT."""
+        return 0x01 if self.state in (cia402.State.FAULT, cia402.State.FAULT_REACTION_ACTIVE) else 0x00
 
     def on_command(self, data: bytes) -> None:
         got = self.rx.check(bytes(data))
@@ -101,15 +125,9 @@ class Drive:
         if self.pending is None:
             return
         (controlword, target), self.pending = self.pending, None
-        before = self.state
-        self.state = cia402.next_state(self.state, controlword)
-        if self.state == cia402.State.OPERATION_ENABLED:
-            if before != cia402.State.OPERATION_ENABLED:
-                self.prev_target_counts = rad_to_counts(q_rad)  # no jump on enabling
+        self.apply_controlword(controlword, q_rad)
+        if self.state == cia402.State.OPERATION_ENABLED and self.mode == cia402.MODE_CYCLIC_SYNC_POSITION:
             self.target_counts = target
-        else:
-            self.target_counts = None
-        self.node.data_store.setdefault(0x6040, {})[0] = controlword.to_bytes(2, "little")
 
     def fault(self, code: int) -> None:
         if self.state != cia402.State.FAULT:
@@ -238,6 +256,12 @@ class SimulatedArm:
         came to rest after a fault, on the physics rather than on the controller's setpoints."""
         for d in self.drives:
             d.node.nmt.start_heartbeat(heartbeat_ms)
+            d.node.data_store.setdefault(0x1017, {})[0] = heartbeat_ms.to_bytes(2, "little")
+            # The object dictionary is the drive's live state, for any master reading it over SDO.
+            d.node.add_read_callback(lambda index, subindex, od, d=d: self._od_read(d, index, subindex))
+            d.node.add_write_callback(
+                lambda index, subindex, od, data, d=d: self._od_write(d, index, subindex, od, data)
+            )
         self._closed = False
         # The heartbeat consumer runs on its own clock, as in a drive: a silent controller is caught
         # even when no SYNC arrives (lockstep) to step the drives.
@@ -281,6 +305,44 @@ class SimulatedArm:
                 with self._lock:
                     for d in self.drives:
                         d.quick_stop(EMCY_HEARTBEAT)
+
+    # -- the object dictionary over SDO (python-can's notifier thread) ---------------------------
+    def _od_read(self, d: Drive, index: int, subindex: int) -> int | None:
+        """The live value of an object a master reads, or None for the stored one."""
+        with self._lock:
+            j = d.joint
+            if index == 0x6041:
+                return d.statusword()
+            if index == 0x6061:
+                return d.mode
+            if index == 0x6064:
+                return rad_to_counts(float(self.physics.data.qpos[j]))
+            if index == 0x606C:
+                return rad_to_counts(float(self.physics.data.qvel[j]))
+            if index == 0x603F:
+                return d.error_code
+            if index == 0x1001:
+                return d.error_register()
+            if index == 0x1003:
+                history = d.counters.emcy[d.emcy_history_from :][::-1][:EMCY_HISTORY]  # newest first
+                return len(history) if subindex == 0 else (history[subindex - 1] if subindex <= len(history) else 0)
+        return None
+
+    def _od_write(self, d: Drive, index: int, subindex: int, od, data: bytes) -> None:
+        """A controlword or a mode written over SDO acts, as on a real drive (CiA 402 allows both
+        paths; the cyclic frames keep their alive counter and CRC)."""
+        value = od.decode_raw(data)
+        with self._lock:
+            if index == 0x6040:
+                d.apply_controlword(int(value), float(self.physics.data.qpos[d.joint]))
+            elif index == 0x6060:
+                d.mode = int(value)
+                if d.mode != cia402.MODE_CYCLIC_SYNC_POSITION:
+                    d.target_counts = d.prev_target_counts  # hold: only cyclic synchronous position moves
+            elif index == 0x1017:
+                d.node.nmt.start_heartbeat(int(value))  # takes effect at once; 0 stops it
+            elif index == 0x1003 and subindex == 0 and int(value) == 0:
+                d.emcy_history_from = len(d.counters.emcy)  # writing 0 clears the history (CiA 301)
 
     # -- bus callbacks (python-can's notifier thread) -------------------------------------------
     def _on_command(self, cob_id: int, data: bytearray, timestamp: float) -> None:

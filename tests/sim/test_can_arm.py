@@ -241,3 +241,49 @@ def test_the_tool_on_its_line_counts_only_short_of_the_target():
             assert arm.collisions == 0  # the tool on its own conductor is allowed
             counts[name] = arm.line_contact_steps
     assert counts["at the target"] == 0 and counts["short of it"] == 5 * arm.substeps
+
+
+def test_a_second_master_reads_the_live_state_and_drives_the_state_machine_over_sdo(request):
+    # canopen's own CiA 402 node, with only the shipped EDS: no PDO set up, so its statusword,
+    # controlword and modes go over SDO. What it reads must be what the drive is.
+    channel = f"test-{request.node.name}"
+    with SimulatedArm(SC, SC.episodes[0].q0_rad, channel=channel) as arm:
+        net = canopen.Network()
+        net.connect(interface="virtual", channel=channel)
+        try:
+            nodes = {i: net.add_node(canopen.BaseNode402(i, str(EDS_PATH))) for i in NODE_IDS}
+            n3 = nodes[3]
+            assert n3.sdo[0x1017].raw == 100  # the period the drives' heartbeats are produced at
+            assert n3.sdo[0x6041].raw & 0x4F == 0x40  # switch on disabled: bit 6
+            assert n3.state == "SWITCH ON DISABLED"
+            assert n3.sdo[0x6061].raw == cia402.MODE_CYCLIC_SYNC_POSITION
+            assert n3.sdo[0x603F].raw == 0 and n3.sdo[0x1001].raw == 0
+            for node in nodes.values():
+                node.state = "OPERATION ENABLED"  # shutdown, switch on, enable: SDO writes to 0x6040
+            assert all(d.state == cia402.State.OPERATION_ENABLED for d in arm.drives)
+            assert all(node.sdo[0x6041].raw & 0x6F == 0x27 for node in nodes.values())
+            for i, node in nodes.items():
+                q = counts_to_rad(node.sdo[0x6064].raw)
+                assert abs(q - SC.episodes[0].q0_rad[i - 1]) < 1e-3
+                assert abs(counts_to_rad(node.sdo[0x606C].raw)) < 1e-2
+
+            # A joint that faults shows it in every object a diagnostic master reads.
+            arm.drives[2].fault(0x8611)
+            assert n3.state == "FAULT"
+            assert n3.sdo[0x603F].raw == 0x8611 and n3.sdo[0x1001].raw & 0x01
+            assert n3.sdo[0x1003][0].raw == 1 and n3.sdo[0x1003][1].raw == 0x8611
+            n3.sdo[0x1003][0].raw = 0  # clearing the history
+            assert n3.sdo[0x1003][0].raw == 0
+            n3.sdo[0x6040].raw = cia402.FAULT_RESET
+            assert n3.state == "SWITCH ON DISABLED" and n3.sdo[0x603F].raw == 0
+
+            # Modes of operation written over SDO: shown in 0x6061, and only cyclic synchronous
+            # position takes targets.
+            n3.sdo[0x6060].raw = 1
+            assert n3.sdo[0x6061].raw == 1
+            n3.sdo[0x6060].raw = cia402.MODE_CYCLIC_SYNC_POSITION
+            assert n3.sdo[0x6061].raw == cia402.MODE_CYCLIC_SYNC_POSITION
+            n3.sdo[0x1017].raw = 50
+            assert n3.sdo[0x1017].raw == 50
+        finally:
+            net.disconnect()
