@@ -175,3 +175,30 @@ class RobotDescription:
 
 HOME_Q_RAD = np.array([np.pi, -np.pi / 2, np.pi / 2, -np.pi / 2, np.pi / 2, 0.0])
 """[CHOICE] A folded start pose facing +x (upper arm up, forearm forward, tool up)."""
+READY_SPREAD_RAD = np.array([0.35, 0.25, 0.3, 0.4, 0.4, 0.5])
+"""Half-widths of the `ready` start envelope about `HOME_Q_RAD`, per joint: the starts every shipped
+policy was trained from."""
+FOLDING_JOINTS = (2, 4)
+"""The elbow and wrist 2: they cannot turn through an odd multiple of pi with the arm clear of itself
+(the forearm folds onto the upper arm, wrist 3 onto the forearm)."""
+
+
+def fold_sector(q_rad):
+    """Which stretch between two odd multiples of pi an angle lies in."""
+    return np.floor((np.asarray(q_rad) + np.pi) / (2 * np.pi))
+
+
+def wound_past_a_fold(q_rad: np.ndarray) -> str | None:
+    """Why no pose of the ready envelope can be reached from `q_rad` by any collision-free motion, or
+    None: the elbow or wrist 2 lies between two odd multiples of pi that hold no copy of the ready
+    pose inside the joint range (the nearest copy lies beyond a fold, the farther beyond a limit). The
+    collision-free joint space falls apart into pieces at the folds; this names the pieces that hold
+    no ready pose."""
+    q = np.asarray(q_rad, float)
+    for j in FOLDING_JOINTS:
+        copies = HOME_Q_RAD[j] + 2 * np.pi * np.arange(-2, 3)
+        lo, hi = Q_MIN_RAD[j] + READY_SPREAD_RAD[j], Q_MAX_RAD[j] - READY_SPREAD_RAD[j]
+        copies = copies[(copies >= lo) & (copies <= hi)]
+        if not np.any(fold_sector(copies) == fold_sector(q[j])):
+            return f"{JOINT_NAMES[j]} at {q[j]:.2f} rad: the ready pose lies past a fold or the joint limit"
+    return None

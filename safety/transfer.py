@@ -30,16 +30,23 @@ from enum import Enum
 
 import numpy as np
 
-from hotstick.core.robot import DQ_MAX_RAD_S, HOME_Q_RAD, JOINT_NAMES, N_JOINTS, Q_MAX_RAD, Q_MIN_RAD
+from hotstick.core.robot import (
+    DQ_MAX_RAD_S,
+    FOLDING_JOINTS,
+    HOME_Q_RAD,
+    JOINT_NAMES,
+    N_JOINTS,
+    Q_MAX_RAD,
+    Q_MIN_RAD,
+    READY_SPREAD_RAD,
+    fold_sector,
+    wound_past_a_fold,
+)
 from hotstick.safety.constraints import ClearanceRows
 from hotstick.safety.filter import SafetyConfig
 
 READY_Q_RAD = HOME_Q_RAD
 """The centre of the `ready` start envelope: upper arm up, forearm toward +x, tool up."""
-READY_SPREAD_RAD = np.array([0.35, 0.25, 0.3, 0.4, 0.4, 0.5])
-"""Half-widths of the `ready` envelope per joint: the starts every shipped policy was trained from."""
-FOLDING_JOINTS = (2, 4)
-"""The elbow and wrist 2: they cannot turn through an odd multiple of pi with the arm clear of itself."""
 TUCK_ELBOW_RAD = 0.9
 """How far the elbow folds the forearm up, from the ready posture, to turn the base compactly."""
 NEAR_LINE_STD_RAD = np.array([0.8, 0.6, 0.6, 0.25, 0.25, 0.25])
@@ -72,29 +79,10 @@ def ready_copy_near(q_rad: np.ndarray) -> np.ndarray:
         lo, hi = Q_MIN_RAD[j] + READY_SPREAD_RAD[j], Q_MAX_RAD[j] - READY_SPREAD_RAD[j]
         copies = copies[(copies >= lo) & (copies <= hi)]
         if j in FOLDING_JOINTS:
-            same = copies[_fold_sector(copies) == _fold_sector(q[j])]
+            same = copies[fold_sector(copies) == fold_sector(q[j])]
             copies = same if same.size else copies
         out[j] = copies[np.argmin(np.abs(copies - q[j]))]
     return out
-
-
-def _fold_sector(q_rad):
-    """Which stretch between two odd multiples of pi an angle lies in."""
-    return np.floor((np.asarray(q_rad) + np.pi) / (2 * np.pi))
-
-
-def wound_past_a_fold(q_rad: np.ndarray) -> str | None:
-    """Why no pose of the ready envelope can be reached from `q_rad` by any collision-free motion, or
-    None: the elbow or wrist 2 lies between two odd multiples of pi that hold no copy of the ready
-    pose inside the joint range (the nearest copy lies beyond a fold, the farther beyond a limit)."""
-    q = np.asarray(q_rad, float)
-    for j in FOLDING_JOINTS:
-        copies = READY_Q_RAD[j] + 2 * np.pi * np.arange(-2, 3)
-        lo, hi = Q_MIN_RAD[j] + READY_SPREAD_RAD[j], Q_MAX_RAD[j] - READY_SPREAD_RAD[j]
-        copies = copies[(copies >= lo) & (copies <= hi)]
-        if not np.any(_fold_sector(copies) == _fold_sector(q[j])):
-            return f"{JOINT_NAMES[j]} at {q[j]:.2f} rad: the ready pose lies past a fold or the joint limit"
-    return None
 
 
 def in_ready_envelope(q_rad: np.ndarray) -> bool:

@@ -23,7 +23,7 @@ from hotstick.core.geometry import segment_pair_distances
 from hotstick.core.ik import solve_point_ik
 from hotstick.core.kinematics import Kinematics
 from hotstick.core.observation import N_ARM, ObservationBuilder
-from hotstick.core.robot import HOME_Q_RAD, N_JOINTS, SELF_PAIRS, RobotDescription, ToolSpec
+from hotstick.core.robot import HOME_Q_RAD, N_JOINTS, SELF_PAIRS, RobotDescription, ToolSpec, wound_past_a_fold
 from hotstick.core.scenario import SCHEMA_ID, Conductor, Episode, Obstacle, Scenario, region_of
 from hotstick.core.scene import SceneGeometry
 
@@ -78,8 +78,8 @@ class PaperEnvelope:
 class StartEnvelope:
     """Where an episode's arm starts, for either family: `ready` (near the ready pose, the starts
     the shipped policies were trained from), `stowed` (folded low, facing away from the work) or `any`
-    (uniform over the joint range). Every start is free of contact and clearance; uniform in each
-    range unless said."""
+    (uniform over the joint range, where a collision-free motion leads to the ready pose). Every start
+    is free of contact and clearance; uniform in each range unless said."""
 
     ready_centre_rad: tuple[float, ...] = tuple(HOME_Q_RAD.tolist())
     """Upper arm up, forearm toward +x, tool up (`core.robot.HOME_Q_RAD`)."""
@@ -95,7 +95,9 @@ class StartEnvelope:
     stowed_wrist_2_rad: tuple[float, float] = (-3.1416, 3.1416)
     stowed_wrist_3_rad: tuple[float, float] = (-3.1416, 3.1416)
     any_rad: tuple[float, float] = (-2 * np.pi, 2 * np.pi)
-    """Every joint's whole range (UR10 datasheet: +-360 deg)."""
+    """Every joint's whole range (UR10 datasheet: +-360 deg), less the stretches of the elbow and wrist 2
+    from which no collision-free motion leads to the ready pose (`core.robot.wound_past_a_fold`: the
+    joint space falls apart at the folds, and 44 % of it holds no ready pose)."""
     moved_start_margin_m: float = 0.04
     """Gap a `stowed` or `any` start keeps to obstacles, the ground and the arm's own links: more than
     the safety monitor's 30 mm threshold, which refuses every motion from a pose already inside it."""
@@ -267,6 +269,8 @@ class EpisodeSampler:
                 q = np.array([rng.uniform(*r) for r in ranges])
             else:
                 q = rng.uniform(*env.any_rad, N_JOINTS)
+                if wound_past_a_fold(q) is not None:
+                    continue  # a piece of joint space the work cannot be reached from
             margin = CONTACT_MARGIN_M if kind == "ready" else env.moved_start_margin_m
             if self.config_ok(q, -1, at_goal=False, contact_margin_m=margin):
                 return q

@@ -88,6 +88,17 @@ def test_each_start_kind_is_drawn_inside_its_envelope_free_of_contact_and_cleara
             assert np.all(np.abs(q) <= 2 * np.pi)
 
 
+def test_any_start_lies_where_a_collision_free_motion_leads_to_the_ready_pose():
+    from hotstick.core.robot import wound_past_a_fold
+
+    rng = np.random.default_rng(3)
+    sampler = EpisodeSampler(family_scene("paper", rng), "paper")
+    starts = np.array([sampler.sample_start(rng, tries=2000, kind="any") for _ in range(40)])
+    assert all(wound_past_a_fold(q) is None for q in starts)
+    # The elbow at pi/2 has copies on both sides of the fold at -pi; past +pi it has none.
+    assert starts[:, 2].max() < np.pi and starts[:, 2].min() < -np.pi < starts[:, 2].max()
+
+
 def test_the_same_seed_gives_the_same_scenes_and_targets_for_every_start_kind():
     from hotstick.sim.episodes import FamilyEpisodes
 
