@@ -49,6 +49,8 @@ def evaluate_through_layer(
         failed = c.clearance_violations + c.collisions + c.limit_violations > 0
         outcome = Outcome.COLLISION if failed else (Outcome.SUCCESS if c.successes else Outcome.INCOMPLETE)
         task = env.task
+        layer = layer_for(task)
+        stop = layer.cause if layer.braking and outcome == Outcome.INCOMPLETE else ""
         records.append(
             EpisodeRecord(
                 outcome,
@@ -62,6 +64,7 @@ def evaluate_through_layer(
                 scene=scene_number(scenes, task.scenario),
                 duration_s=c.physics_steps * env.physics.timestep(),
                 start=started[0],
+                stop=stop,
             )
         )
         if progress:

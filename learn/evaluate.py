@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import bisect
 import itertools
+import re
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -44,6 +45,9 @@ class EpisodeRecord:
     start: str = ""
     """How the stack started the episode (`safety.transfer.PlanStatus`: "in ready envelope", "ok"
     for a planned transfer, or why there was none); empty for a policy run alone."""
+    stop: str = ""
+    """Through the safety layer: the cause of a stop that ended the episode short of the target
+    (`SafetyLayer.cause`), empty otherwise."""
 
 
 STEP_BINS = ((1, 10), (11, 30), (31, None))
@@ -145,7 +149,18 @@ def summarize(recs: list[EpisodeRecord]) -> dict:
     starts = Counter(r.start for r in recs if r.start)
     if starts:
         summary["starts"] = dict(starts.most_common())
+    stopped = {k: r.stop for k, r in enumerate(recs) if r.stop}
+    if stopped:
+        summary["stops"] = dict(Counter(stop_kind(c) for c in stopped.values()).most_common())
+        summary["stopped_episodes"] = {str(k): c for k, c in stopped.items()}
     return summary
+
+
+def stop_kind(cause: str) -> str:
+    """A stop's cause without its figures: "monitor: clearance ... (wrist_3 / conductor 1 ...)" and
+    "tracking error 19 mm (budget 30 mm)" count with their kind."""
+    kind = re.sub(r"[-+]?\d+(\.\d+)?", "#", cause)
+    return re.sub(r" #+ mm at # s of a # s stop", "", kind)
 
 
 def _time_to_target(recs: list[EpisodeRecord]) -> dict:
@@ -243,6 +258,8 @@ def markdown_table(summary: dict, title: str = "") -> str:
         lines.append(f"time to target (successes): median {t['p50']:.2f} s, p90 {t['p90']:.2f} s")
     if summary.get("starts"):
         lines.append("starts: " + ", ".join(f"{k} {v}" for k, v in summary["starts"].items()))
+    if summary.get("stops"):
+        lines.append("stopped by the safety layer: " + "; ".join(f"{k} {v}" for k, v in summary["stops"].items()))
     if summary.get("line_contact_rate"):
         lines.append(
             f"tool on its target conductor before the target in {100 * summary['line_contact_rate']:.1f} % of episodes"

@@ -175,9 +175,12 @@ class Monitor:
             [at_samples, per_interval, ca.mmin(room)],
         )
         self._fn = CompiledFunction(fn)
+        self._rows_at = one  # uncompiled: only to say what failed when a setpoint is refused
+        self._d_min = self.rows.d_min[active]
         table = np.concatenate([scene.hazard_segments_m.reshape(-1, 6), scene.hazard_radii_m[:, None]], axis=1)
         self._fn.bind(4, kinematics.tool_params)
         self._fn.bind(5, table.ravel())
+        self._tool, self._table = np.asarray(kinematics.tool_params, float), table.ravel()
         self._samples = stop_samples
         self._fractions = (np.arange(stop_samples) + 1.0) / stop_samples
         self._qs = np.zeros((n, N_JOINTS))
@@ -271,5 +274,21 @@ class Monitor:
         # swings about its base: the tip's worst-case reach counts for the whole capsule).
         lowest = self._scan(float(at_samples[0]), between, 0.0, duration / self._samples, REFINE_DEPTH)
         if not lowest >= 0.0:
-            return MonitorResult(False, "clearance at the setpoint or along its stop", lowest, duration)
+            why = f"clearance at the setpoint or along its stop ({self._closest_on_stop(duration)})"
+            return MonitorResult(False, why, lowest, duration)
         return MonitorResult(True, "", lowest, duration)
+
+    def _closest_on_stop(self, duration: float, samples: int = 40) -> str:
+        """Where the refused stop (the last one computed) comes closest: the row, its slack and the time
+        into the stop, from `samples` exact evaluations; a slack >= 0 there means the stop was refused
+        on the bound between the monitor's samples, not at a sample."""
+        tool, haz = self._tool, self._table
+        worst = (np.inf, 0, 0.0)
+        for t in np.linspace(0.0, duration, samples + 1):
+            q, _, _ = self._traj.at_time(float(t)) if t > 0 else (self._qs[0], None, None)
+            slack = np.asarray(self._rows_at(np.asarray(q, float), tool, haz)).ravel() - self._d_min
+            k = int(np.argmin(slack))
+            if slack[k] < worst[0]:
+                worst = (float(slack[k]), k, float(t))
+        slack, k, t = worst
+        return f"{self._names[k]} {1000 * slack:+.0f} mm at {t:.2f} s of a {duration:.2f} s stop"

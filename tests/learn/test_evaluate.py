@@ -78,3 +78,25 @@ def test_the_report_names_the_scenes_that_hold_the_failures():
 def test_a_family_evaluation_counts_a_new_scene_every_ten_episodes():
     recs = run_episodes(lambda obs: np.zeros(6), FamilyEpisodes("paper"), 12, TaskConfig(time_limit_s=0.2), seed=0)
     assert [r.scene for r in recs] == [0] * 10 + [1] * 2
+
+
+def test_what_ended_each_stopped_episode_is_reported_by_kind_and_by_episode():
+    from hotstick.learn.evaluate import EpisodeRecord, stop_kind
+
+    monitor = "monitor: clearance at the setpoint or along its stop (wrist_3 / post_0 {} mm at 0.00 s of a 0.01 s stop)"
+    recs = [
+        EpisodeRecord(Outcome.INCOMPLETE, 1, 0.0, 10, 0.1, 0.1, stop=monitor.format("-6")),
+        EpisodeRecord(Outcome.SUCCESS, 1, 1.0, 10, 0.1, 0.1),
+        EpisodeRecord(Outcome.INCOMPLETE, 2, 0.0, 10, 0.1, 0.1, stop=monitor.format("-1")),
+        EpisodeRecord(Outcome.INCOMPLETE, 3, 0.0, 10, 0.1, 0.1, stop="tracking error 19 mm (budget 30 mm)"),
+        EpisodeRecord(Outcome.INCOMPLETE, 3, 0.0, 10, 0.1, 0.1),  # out of time, no stop
+    ]
+    s = summarize(recs)
+    assert s["stops"] == {
+        "monitor: clearance at the setpoint or along its stop (wrist_# / post_#)": 2,
+        "tracking error # mm (budget # mm)": 1,
+    }
+    assert s["stopped_episodes"] == {"0": recs[0].stop, "2": recs[2].stop, "3": recs[3].stop}
+    assert stop_kind("filter: primal infeasible") == "filter: primal infeasible"
+    assert "stopped by the safety layer: monitor: clearance" in markdown_table(s)
+    assert "stops" not in summarize(recs[1:2])

@@ -1,5 +1,7 @@
 """The monitor's check along a stop: samples, and the bound between them."""
 
+import re
+
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -103,6 +105,11 @@ def test_a_stop_that_sweeps_through_a_conductor_between_its_samples_is_refused()
     res = on_path.check(sp, sp)
     assert not res.ok and "along its stop" in res.reason
     assert res.min_slack_m < 0.0
+    # The refusal says where: the tool against the conductor, partway into the stop (not at its
+    # start, which is 7 cm clear).
+    where = re.search(r"\(tool / (.+?) ([-+]\d+) mm at ([\d.]+) s of a ([\d.]+) s stop\)", res.reason)
+    assert where is not None, res.reason
+    assert 0.0 < float(where.group(3)) < float(where.group(4))
     # A slow swing of the tool onto the same conductor is no strike: the wrist at 0.3 rad/s stops
     # within a few centimetres, and the check lets it through where it does not reach the conductor.
     slow = Setpoint(HOME_Q_RAD.copy(), sp.dq_rad_s * 0.05, np.zeros(N_JOINTS))
