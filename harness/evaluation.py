@@ -16,7 +16,7 @@ from pathlib import Path
 from hotstick.core.robot import DQ_MAX_RAD_S
 from hotstick.deploy.onnx_policy import OnnxPolicy, PolicyLoadError
 from hotstick.harness.layered_eval import evaluate_through_layer
-from hotstick.harness.staged import StagedPolicy
+from hotstick.harness.staged import StagedPolicy, episode_limit_s
 from hotstick.learn.checkpoint import CheckpointError
 from hotstick.learn.evaluate import run_episodes, summarize
 from hotstick.learn.policies import Policy, deployed_actor_of, load_policy, task_for_training_config
@@ -90,7 +90,12 @@ def evaluate_policy(
     does (`harness.staged`): from a start outside the ready envelope a planned transfer first."""
     policy = policy_under_test(path, actor)
     source = episodes_for(scenarios, episode, start)
-    limit_s = EPISODE_S[start or "ready"]
+    if start is None and not (scenarios in FAMILIES and episode is None):
+        # A scenario file's own starts: the longest limit its episodes need, as `hotstick hil` gives.
+        listed = scenario_from_arg(scenarios).episodes
+        limit_s = max(episode_limit_s(e) for e in ([listed[episode]] if episode is not None else listed))
+    else:
+        limit_s = EPISODE_S[start or "ready"]
     if safety:
         staged = StagedPolicy(lambda obs: policy.act(obs) * DQ_MAX_RAD_S)
         recs = evaluate_through_layer(staged, source, episodes, seed, limit_s, progress=progress, on_reset=staged.start)

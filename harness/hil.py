@@ -34,9 +34,8 @@ from hotstick.deploy.onnx_policy import OnnxPolicy
 from hotstick.deploy.scheduling import realtime_priority
 from hotstick.harness.arm_process import arm_elsewhere, arm_stats
 from hotstick.harness.hil_report import markdown, write_plots
-from hotstick.safety.transfer import in_ready_envelope
+from hotstick.harness.staged import episode_limit_s
 from hotstick.sim.can_arm import SimulatedArm
-from hotstick.sim.families import EPISODE_S
 
 
 @contextlib.contextmanager
@@ -162,12 +161,6 @@ def run_episode(
         "arm_process": arm_process,
         "scheduling": {"controller": scheduling, "arm": arm_scheduling},
     }
-
-
-def episode_limit_s(episode) -> float:
-    """An episode's simulated time limit: the policy's 10 s from the ready envelope; from anywhere
-    else the transfer's time on top (`sim.families.EPISODE_S`)."""
-    return EPISODE_S["ready"] if in_ready_envelope(episode.q0_rad) else EPISODE_S["any"]
 
 
 def _percentiles(values: list[float]) -> dict:

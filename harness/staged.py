@@ -17,7 +17,15 @@ import numpy as np
 from hotstick.core.observation import SLICES
 from hotstick.core.robot import N_JOINTS
 from hotstick.safety.filter import SafetyConfig, filter_rows
-from hotstick.safety.transfer import JointSpacePlanner, PlanStatus, Transfer, TransferConfig, policy_view
+from hotstick.safety.transfer import (
+    JointSpacePlanner,
+    PlanStatus,
+    Transfer,
+    TransferConfig,
+    in_ready_envelope,
+    policy_view,
+)
+from hotstick.sim.families import EPISODE_S
 
 Policy = Callable[[np.ndarray], np.ndarray]
 """Raw observation (float32) -> joint velocity, in the caller's unit (`StagedPolicy.unit_rad_s`)."""
@@ -88,3 +96,9 @@ class StagedPolicy:
         shown = np.array(obs, np.float32, copy=True)
         shown[SLICES["q_rad"]] = policy_view(obs[SLICES["q_rad"]])
         return self.policy(shown)
+
+
+def episode_limit_s(episode) -> float:
+    """An episode's simulated time limit: the policy's 10 s from the ready envelope; from anywhere
+    else the transfer's time on top (`sim.families.EPISODE_S`)."""
+    return EPISODE_S["ready"] if in_ready_envelope(episode.q0_rad) else EPISODE_S["any"]
