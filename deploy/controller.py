@@ -35,6 +35,7 @@ from hotstick.safety.transfer import (
     TransferConfig,
     TransferPlan,
     policy_view,
+    revolutions_from_ready,
     start_problem,
     wound_past_a_fold,
 )
@@ -175,6 +176,8 @@ class Controller:
         self.transfer: Transfer | None = None
         self.handoff_cycle: int | None = None
         """The cycle the policy took over from the transfer (0 without a transfer)."""
+        self.revolutions_rad = np.zeros(N_JOINTS)
+        """Whole revolutions taken off the joints the policy is shown (`safety.transfer.policy_view`)."""
         self._tick_phase = 0
         self.success_tolerance_m = success_tolerance_m
         self.feedback_timeout_s = feedback_timeout_s
@@ -275,6 +278,7 @@ class Controller:
             return False
         self.transfer = Transfer(self.plan, self.planner.cfg) if self.plan.status == PlanStatus.OK else None
         self.handoff_cycle = None if self.transfer is not None else 0
+        self.revolutions_rad = revolutions_from_ready(q0)
         self._tick_phase = 0
         return True
 
@@ -380,10 +384,11 @@ class Controller:
                 return (time.perf_counter() - tp) * 1e6
             self.transfer, self.handoff_cycle = None, self.cycle
             self._tick_phase = self.cycle % self.policy_every  # the policy's first tick is now
+            self.revolutions_rad = revolutions_from_ready(q)
         if self.state == ControllerState.RUNNING and (self.cycle - self._tick_phase) % self.policy_every == 0:
             self._ticked = True
             shown = obs.astype(np.float32)
-            shown[SLICES["q_rad"]] = policy_view(obs[SLICES["q_rad"]])
+            shown[SLICES["q_rad"]] = policy_view(obs[SLICES["q_rad"]], self.revolutions_rad)
             res = self.policy.infer(shown)
             if v_override is not None:
                 res = v_override

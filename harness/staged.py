@@ -24,6 +24,7 @@ from hotstick.safety.transfer import (
     TransferConfig,
     in_ready_envelope,
     policy_view,
+    revolutions_from_ready,
 )
 from hotstick.sim.families import EPISODE_S
 
@@ -56,6 +57,8 @@ class StagedPolicy:
         """False when the start was refused: the arm stays where it is."""
         self.transfer_steps = 0
         """Observations answered by the transfer in this episode."""
+        self.revolutions_rad = np.zeros(N_JOINTS)
+        """Taken off the joint angles the policy is shown (`safety.transfer.policy_view`)."""
 
     def _planner(self, task) -> JointSpacePlanner:
         # One planner per scene and target (a planner holds the scene's compiled rows). The scenario
@@ -82,6 +85,7 @@ class StagedPolicy:
         self.moving = plan.ok
         self.transfer = Transfer(plan, self.cfg) if plan.status == PlanStatus.OK else None
         self.transfer_steps = 0
+        self.revolutions_rad = revolutions_from_ready(task.episode.q0_rad)
         return plan.status.value
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
@@ -92,9 +96,12 @@ class StagedPolicy:
             if v is not None:
                 self.transfer_steps += 1
                 return v / self.unit_rad_s
-            self.transfer = None
+            self.transfer = None  # the handoff: the policy takes over where the arm stands
+            self.revolutions_rad = revolutions_from_ready(obs[SLICES["q_rad"]])
+        if not np.any(self.revolutions_rad):
+            return self.policy(obs)
         shown = np.array(obs, np.float32, copy=True)
-        shown[SLICES["q_rad"]] = policy_view(obs[SLICES["q_rad"]])
+        shown[SLICES["q_rad"]] = policy_view(obs[SLICES["q_rad"]], self.revolutions_rad)
         return self.policy(shown)
 
 

@@ -97,6 +97,7 @@ class SafetyLayer:
         """Leave the stop: the smoother restarts from the measured state, so the first command equals it."""
         self.smoother.reset(q_measured, dq_measured)
         self.filter.reset()
+        self.monitor.rearm(q_measured)
         self._v_cmd = np.array(self.smoother.state.dq_rad_s)
         self.braking, self.cause = False, ""
         self._refused_in_row = 0

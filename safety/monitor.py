@@ -44,6 +44,8 @@ from hotstick.core.smoothing import Setpoint
 from hotstick.safety.constraints import ClearanceRows, rows_sx
 
 _TOL = 1e-6
+START_TOLERANCE_M = 1e-4
+"""How much closer than at the start a row already inside its threshold may come (numerical slack)."""
 REFINE_DEPTH = 2
 """Levels of finer sampling for a stop interval whose bound fails (each divides it by stop_samples)."""
 
@@ -141,10 +143,10 @@ class Monitor:
         a0 = ca.MX.sym("a0", N_JOINTS)  # the setpoint's acceleration
         dt = ca.MX.sym("dt")  # time between stop samples
         tool, haz = ca.MX.sym("tool", 2), ca.MX.sym("haz", h * 7)
+        floor = ca.MX.sym("floor", len(active))  # each row's threshold: d_min, or lower from a tight start
         # A loop over one compiled copy of the rows (map), not n inlined copies: small code, fast build.
         d = one.map(n, "serial")(qs, ca.repmat(tool, 1, n), ca.repmat(haz, 1, n))
-        d_min = ca.DM(self.rows.d_min[active])
-        slack = d - ca.repmat(d_min, 1, n)  # (rows, samples)
+        slack = d - ca.repmat(floor, 1, n)  # (rows, samples)
         # Between samples (module docstring): each row's slack stays >= (s0 + s1 - L) / 2, with L its
         # capsules' reach times each joint's largest travel over the interval.
         acc = ca.repmat(ca.DM(DDQ_MAX_RAD_S2 * (1 + 1e-3)), 1, n - 1)
@@ -171,12 +173,15 @@ class Monitor:
         per_interval = ca.vertcat(*[ca.mmin(between[:, k]) if swept else inf for k in range(n - 1)])
         fn = ca.Function(
             f"hs_monitor_swept_{h}h_{len(active)}r_{n}s",
-            [qs, vs, a0, dt, tool, haz],
-            [at_samples, per_interval, ca.mmin(room)],
+            [qs, vs, a0, dt, tool, haz, floor],
+            [at_samples, per_interval, ca.mmin(room), d[:, 0]],
         )
         self._fn = CompiledFunction(fn)
         self._rows_at = one  # uncompiled: only to say what failed when a setpoint is refused
         self._d_min = self.rows.d_min[active]
+        self._floor = self._d_min.copy()
+        self._tight = False
+        self._fn.bind(6, self._floor)
         table = np.concatenate([scene.hazard_segments_m.reshape(-1, 6), scene.hazard_radii_m[:, None]], axis=1)
         self._fn.bind(4, kinematics.tool_params)
         self._fn.bind(5, table.ravel())
@@ -221,7 +226,7 @@ class Monitor:
             self._sub_qs[i], self._sub_vs[i], acc = at(t0 + i * step)
             if i == 0:
                 a0 = np.asarray(acc)  # the rest of a stop is the stop from this state
-        at_samples, between, room = self._fn.call_free(
+        at_samples, between, room, _ = self._fn.call_free(
             (0, 1, 2, 3), self._sub_qs.ravel(), self._sub_vs.ravel(), a0, step
         )
         if not room[0] >= 0.0:
@@ -265,7 +270,7 @@ class Monitor:
         at = self._traj.at_time
         for k, f in enumerate(self._fractions, start=1):
             self._qs[k], self._vs[k], _ = at(duration * f)
-        at_samples, between, room = self._fn.call_free(
+        at_samples, between, room, d_setpoint = self._fn.call_free(
             (0, 1, 2, 3), self._qs.ravel(), self._vs.ravel(), ddq, duration / self._samples
         )
         if room[0] < 0.0:
@@ -276,7 +281,27 @@ class Monitor:
         if not lowest >= 0.0:
             why = f"clearance at the setpoint or along its stop ({self._closest_on_stop(duration)})"
             return MonitorResult(False, why, lowest, duration)
+        if self._tight:
+            self._raise_floor(d_setpoint)
         return MonitorResult(True, "", lowest, duration)
+
+    def rearm(self, q_rad: np.ndarray) -> None:
+        """The arm starts (or restarts) at rest at `q_rad`. A row it already holds tighter than the
+        monitor's threshold (a ready start 20-30 mm from a post, inside the 30 mm contact threshold)
+        would refuse every setpoint, moving away included: that row's threshold becomes its distance
+        now, so setpoints and stops may not bring it closer, and it rises with every accepted
+        setpoint back to the full threshold (DESIGN: inside a margin, move away or stop)."""
+        d = np.asarray(self._rows_at(np.asarray(q_rad, float), self._tool, self._table)).ravel()
+        self._floor = np.minimum(self._d_min, d - START_TOLERANCE_M)
+        self._tight = bool(np.any(self._floor < self._d_min))
+        self._fn.bind(6, self._floor)
+
+    def _raise_floor(self, d_setpoint: np.ndarray) -> None:
+        """An accepted setpoint's distances raise the tight rows' thresholds toward d_min, never lower."""
+        floor = np.maximum(self._floor, np.minimum(self._d_min, d_setpoint - START_TOLERANCE_M))
+        self._tight = bool(np.any(floor < self._d_min))
+        self._floor = floor
+        self._fn.bind(6, floor)
 
     def _closest_on_stop(self, duration: float, samples: int = 40) -> str:
         """Where the refused stop (the last one computed) comes closest: the row, its slack and the time
@@ -286,7 +311,7 @@ class Monitor:
         worst = (np.inf, 0, 0.0)
         for t in np.linspace(0.0, duration, samples + 1):
             q, _, _ = self._traj.at_time(float(t)) if t > 0 else (self._qs[0], None, None)
-            slack = np.asarray(self._rows_at(np.asarray(q, float), tool, haz)).ravel() - self._d_min
+            slack = np.asarray(self._rows_at(np.asarray(q, float), tool, haz)).ravel() - self._floor
             k = int(np.argmin(slack))
             if slack[k] < worst[0]:
                 worst = (float(slack[k]), k, float(t))

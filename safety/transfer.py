@@ -57,13 +57,22 @@ START_TOLERANCE_M = 1e-4
 """How much a row the start holds tighter than wanted may lose along the path (numerical slack)."""
 
 
-def policy_view(q_rad: np.ndarray) -> np.ndarray:
-    """The joint angles as the policy is shown them: each within pi of the ready pose. A joint turned
-    by a whole revolution is the same arm, and the policy was only ever shown angles near the ready
-    pose; the layer, the drives and the planner keep the true angles."""
+def revolutions_from_ready(q_rad: np.ndarray) -> np.ndarray:
+    """Whole revolutions, in radians (multiples of 2 pi), by which each joint stands turned from the
+    nearest copy of the ready pose. Fixed for an episode where the policy takes over (its start, or
+    the transfer's handoff) and taken off what the policy is shown from then on (`policy_view`)."""
     q = np.asarray(q_rad, float)
-    wrapped = READY_Q_RAD + (q - READY_Q_RAD + np.pi) % (2 * np.pi) - np.pi
-    return np.where(np.abs(q - READY_Q_RAD) <= np.pi, q, wrapped)  # angles already in place untouched
+    return 2 * np.pi * np.round((q - READY_Q_RAD) / (2 * np.pi))
+
+
+def policy_view(q_rad: np.ndarray, revolutions_rad: np.ndarray) -> np.ndarray:
+    """The joint angles as the policy is shown them: turned back by the episode's whole revolutions
+    (`revolutions_from_ready` where the policy took over). A joint turned by a whole revolution is
+    the same arm, and the policy was only ever shown angles about the ready pose; the layer, the
+    drives and the planner keep the true angles. Zero revolutions (every ready start) shows the
+    angles bit for bit as measured, also when a joint later moves more than pi from the ready pose."""
+    q = np.asarray(q_rad, float)
+    return q if not np.any(revolutions_rad) else q - revolutions_rad
 
 
 def ready_copy_near(q_rad: np.ndarray) -> np.ndarray:
@@ -87,7 +96,8 @@ def ready_copy_near(q_rad: np.ndarray) -> np.ndarray:
 
 def in_ready_envelope(q_rad: np.ndarray) -> bool:
     """Within the `ready` envelope, up to whole revolutions: the policy can start here as it is."""
-    return bool(np.all(np.abs(policy_view(q_rad) - READY_Q_RAD) <= READY_SPREAD_RAD + 1e-9))
+    q = np.asarray(q_rad, float)
+    return bool(np.all(np.abs(q - revolutions_from_ready(q) - READY_Q_RAD) <= READY_SPREAD_RAD + 1e-9))
 
 
 @dataclass(frozen=True)

@@ -167,3 +167,56 @@ def test_an_interval_whose_bound_fails_is_sampled_finer_and_passes_when_the_path
     ]
     assert min(path) > 0.0  # the path is in fact clear
     assert res.ok and 0.0 <= res.min_slack_m <= min(path) + 1e-9
+
+
+def _post_beside_the_wrist(gap_m: float) -> tuple[Monitor, np.ndarray]:
+    """A vertical post `gap_m` from the arm at the ready pose (the monitor's contact threshold is
+    30 mm), and the unit joint direction that moves the arm away from it fastest."""
+    seg = KIN.segments(HOME_Q_RAD)
+    wrist = 0.5 * (seg[-2, 0] + seg[-2, 1])
+    none = np.zeros((0, 2, 3))
+
+    def monitor(offset: float) -> Monitor:
+        post = wrist + np.array([offset, 0.0, 0.0])
+        axis = np.array([[post - [0, 0, 0.5], post + [0, 0, 0.5]]])
+        scene = SceneGeometry((), none, np.zeros(0), ("post",), axis, np.array([0.05]), 0.3)
+        return Monitor(
+            KIN, scene, position_uncertainty_m=0.0, target_conductor=-1, cycle_s=0.002, tracking_error_m=0.03
+        )
+
+    def gap(mon: Monitor, q: np.ndarray) -> float:
+        active = np.flatnonzero(mon.rows.active & mon.rows.is_hazard_row)
+        return float(np.min(mon.rows.evaluate(q)[0][active]))
+
+    lo, hi = 0.0, 1.0  # bisect the post's offset for the wanted gap
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if gap(monitor(mid), HOME_Q_RAD) < gap_m else (lo, mid)
+    mon = monitor(hi)
+    grad = np.array([gap(mon, HOME_Q_RAD + 1e-4 * e) - gap(mon, HOME_Q_RAD) for e in np.eye(N_JOINTS)])
+    return mon, grad / np.linalg.norm(grad)
+
+
+def _at_rest(q: np.ndarray) -> Setpoint:
+    return Setpoint(np.asarray(q, float), np.zeros(N_JOINTS), np.zeros(N_JOINTS))
+
+
+def test_a_start_inside_the_threshold_may_move_away_and_never_closer():
+    # A ready start 20 mm from a post, inside the monitor's 30 mm: without rearming every setpoint is
+    # refused, moving away included (the paper policy's stops at its first cycle). From the start the
+    # row may not come closer than it is; moving away raises it back to the full threshold.
+    mon, away = _post_beside_the_wrist(0.020)
+    start = _at_rest(HOME_Q_RAD)
+    assert not mon.check(start, start).ok
+    mon.rearm(HOME_Q_RAD)
+    assert mon.check(start, start).ok
+    closer = _at_rest(HOME_Q_RAD - 0.01 * away)
+    assert not mon.check(closer, start).ok
+    step = _at_rest(HOME_Q_RAD + 0.01 * away)
+    assert mon.check(step, start).ok
+    far = _at_rest(HOME_Q_RAD + 0.2 * away)
+    assert mon.check(far, step).ok  # clear of the threshold again: the row's own threshold is back
+    back = _at_rest(HOME_Q_RAD + 0.012 * away)
+    rows = np.flatnonzero(mon.rows.active & mon.rows.is_hazard_row)
+    assert 0.020 < np.min(mon.rows.evaluate(back.q_rad)[0][rows]) < 0.030  # farther than the start, inside 30 mm
+    assert not mon.check(back, far).ok

@@ -16,6 +16,7 @@ from hotstick.safety.transfer import (
     in_ready_envelope,
     policy_view,
     ready_copy_near,
+    revolutions_from_ready,
     start_problem,
     wound_past_a_fold,
 )
@@ -55,11 +56,16 @@ def test_a_ready_start_needs_no_transfer_and_the_policy_sees_it_unchanged(planne
     q = READY_Q_RAD + 0.9 * READY_SPREAD_RAD
     plan = planner.plan(q)
     assert plan.status == PlanStatus.IN_ENVELOPE and plan.ok
-    np.testing.assert_array_equal(policy_view(q), q)  # bit for bit: nothing the policy knew changes
+    none = revolutions_from_ready(q)
+    np.testing.assert_array_equal(policy_view(q, none), q)  # bit for bit: nothing the policy knew changes
+    # Later in the episode a joint more than pi from the ready pose is still shown as measured: the
+    # policy was trained so.
+    far = q + np.array([3.5, 0, 0, 0, 0, 0])
+    np.testing.assert_array_equal(policy_view(far, none), far)
     turned = q.copy()
     turned[5] += 2 * np.pi  # wrist 3 a revolution on: the same arm
     assert in_ready_envelope(turned)
-    np.testing.assert_allclose(policy_view(turned), q, atol=1e-12)
+    np.testing.assert_allclose(policy_view(turned, revolutions_from_ready(turned)), q, atol=1e-12)
 
 
 def test_the_handoff_copy_stays_on_the_elbow_and_wrists_side_of_their_folds():
