@@ -10,7 +10,7 @@ export MUJOCO_GL ?= egl
 $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[train,dev]'
+	$(PY) -m pip install -q -e '.[train,cluster,dev]'
 	touch $@
 
 demo: $(VENV)/.installed

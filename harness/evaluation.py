@@ -14,11 +14,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from hotstick.core.robot import DQ_MAX_RAD_S
-from hotstick.deploy.onnx_policy import OnnxPolicy, PolicyLoadError
+from hotstick.deploy.onnx_policy import OnnxPolicy, PolicyLoadError, file_sha256
+from hotstick.harness.backend import Backend
+from hotstick.harness.eval_chunks import EVAL_CHUNK_EPISODES, evaluate_in_chunks
 from hotstick.harness.layered_eval import evaluate_through_layer
 from hotstick.harness.staged import StagedPolicy, episode_limit_s
+from hotstick.harness.verify import code_fingerprint
 from hotstick.learn.checkpoint import CheckpointError
-from hotstick.learn.evaluate import run_episodes, summarize
+from hotstick.learn.evaluate import EpisodeRecord, run_episodes, summarize
 from hotstick.learn.policies import Policy, deployed_actor_of, load_policy, task_for_training_config
 from hotstick.learn.tasks import evaluation_task_for
 from hotstick.sim.episodes import (
@@ -74,6 +77,63 @@ def episodes_for(scenarios: str, episode: int | None = None, start: str | None =
     return FixedEpisode(scenario, episode) if episode is not None else ListedEpisodes(scenario)
 
 
+def episode_limit_for(scenarios: str, episode: int | None, start: str | None) -> float:
+    """The simulated seconds an evaluation episode may last: its start kind's limit, or for a
+    scenario file's own starts the longest its episodes need, as `hotstick hil` gives."""
+    if start is None and not (scenarios in FAMILIES and episode is None):
+        listed = scenario_from_arg(scenarios).episodes
+        return max(episode_limit_s(e) for e in ([listed[episode]] if episode is not None else listed))
+    return EPISODE_S[start or "ready"]
+
+
+def episode_records(
+    policy: PolicyUnderTest,
+    source: EpisodeSource,
+    n: int,
+    seed: int,
+    safety: bool,
+    limit_s: float,
+    progress: Callable[[int], None] | None = None,
+    position: dict | None = None,
+) -> list[EpisodeRecord]:
+    """`n` episodes of the policy as the stack runs it (`harness.staged`: from a start outside the
+    ready envelope a planned transfer first), alone or through the layer; from the seed's first
+    episode, or from `position` in its stream (`LiveLineReach.stream_position`)."""
+    if safety:
+        staged = StagedPolicy(lambda obs: policy.act(obs) * DQ_MAX_RAD_S)
+        return evaluate_through_layer(
+            staged, source, n, seed, limit_s, progress=progress, on_reset=staged.start, position=position
+        )
+    staged = StagedPolicy(policy.act, unit_rad_s=DQ_MAX_RAD_S)
+    task = dataclasses.replace(policy.task, time_limit_s=limit_s)
+    return run_episodes(staged, source, n, task, seed, progress=progress, on_reset=staged.start, position=position)
+
+
+@dataclass(frozen=True)
+class EvalSetup:
+    """What every chunk of an evaluation runs with (`harness.eval_chunks`); arguments of `evaluate_policy`."""
+
+    policy: str
+    scenarios: str
+    seed: int
+    safety: bool
+    episode: int | None
+    actor: str | None
+    start: str | None
+    limit_s: float
+
+
+EVALUATED_CODE = ("core", "sim", "safety", "learn", "deploy", "harness")
+"""The sources an evaluation's records depend on: chunks computed by other code are not reused."""
+
+
+def run_eval_chunk(setup: EvalSetup, position: dict, n: int) -> list[EpisodeRecord]:
+    """`n` episodes of an evaluation from `position` in its stream: in a worker, a Ray task or here."""
+    policy = policy_under_test(Path(setup.policy), setup.actor)
+    source = episodes_for(setup.scenarios, setup.episode, setup.start)
+    return episode_records(policy, source, n, setup.seed, setup.safety, setup.limit_s, position=position)
+
+
 def evaluate_policy(
     path: Path,
     scenarios: str,
@@ -85,24 +145,37 @@ def evaluate_policy(
     actor: str | None = None,
     progress: Callable[[int], None] | None = None,
     start: str | None = None,
+    backend: Backend | None = None,
+    parts_dir: Path | None = None,
+    chunk_episodes: int = EVAL_CHUNK_EPISODES,
 ) -> dict:
-    """The evaluation report (`learn.evaluate.summarize` and what ran). The policy runs as the stack
-    does (`harness.staged`): from a start outside the ready envelope a planned transfer first."""
+    """The evaluation report (`learn.evaluate.summarize` and what ran). On a `backend` that cuts the
+    work into chunks (`harness.eval_chunks`) the report is the same, episode by episode."""
     policy = policy_under_test(path, actor)
-    source = episodes_for(scenarios, episode, start)
-    if start is None and not (scenarios in FAMILIES and episode is None):
-        # A scenario file's own starts: the longest limit its episodes need, as `hotstick hil` gives.
-        listed = scenario_from_arg(scenarios).episodes
-        limit_s = max(episode_limit_s(e) for e in ([listed[episode]] if episode is not None else listed))
+    source = episodes_for(scenarios, episode, start)  # a bad --episode is refused here, by name
+    limit_s = episode_limit_for(scenarios, episode, start)
+    if backend is not None and backend.chunked:
+        setup = EvalSetup(str(path), scenarios, seed, safety, episode, actor, start, limit_s)
+        meta = {
+            **dataclasses.asdict(setup),
+            "policy_sha256": file_sha256(path),
+            "chunk_episodes": chunk_episodes,
+            "code_sha256": code_fingerprint(EVALUATED_CODE),
+        }
+        recs = evaluate_in_chunks(
+            run_eval_chunk,
+            setup,
+            source,
+            seed,
+            episodes,
+            backend,
+            chunk_size=chunk_episodes,
+            progress=progress,
+            parts_dir=parts_dir,
+            meta=meta,
+        )
     else:
-        limit_s = EPISODE_S[start or "ready"]
-    if safety:
-        staged = StagedPolicy(lambda obs: policy.act(obs) * DQ_MAX_RAD_S)
-        recs = evaluate_through_layer(staged, source, episodes, seed, limit_s, progress=progress, on_reset=staged.start)
-    else:
-        staged = StagedPolicy(policy.act, unit_rad_s=DQ_MAX_RAD_S)
-        task = dataclasses.replace(policy.task, time_limit_s=limit_s)
-        recs = run_episodes(staged, source, episodes, task, seed, progress=progress, on_reset=staged.start)
+        recs = episode_records(policy, source, episodes, seed, safety, limit_s, progress)
     s = summarize(recs)
     s.update({"policy": str(path), "scenarios": scenarios, "seed": seed, "algo": policy.algo, "safety": safety})
     s["start"] = start or ("ready" if scenarios in FAMILIES else "listed")

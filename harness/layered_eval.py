@@ -31,10 +31,14 @@ def evaluate_through_layer(
     duration_s: float = EPISODE_S,
     progress: Callable[[int], None] | None = None,
     on_reset: Callable[[object], str] | None = None,
+    position: dict | None = None,
 ) -> list[EpisodeRecord]:
     """`n` episodes of `policy_rad_s` (observation -> rad/s) from `source`, drawn with `seed`;
-    `on_reset(task)` at each episode's start (a staged policy plans there) says how it started."""
+    `on_reset(task)` at each episode's start (a staged policy plans there) says how it started.
+    With `position` (`LiveLineReach.stream_position`), the episodes are the seed's from there on."""
     env = make_env(source, TaskConfig(time_limit_s=duration_s), seed=seed)
+    if position is not None:
+        env.task.seek(position)
     layer_for = LayerPerScene(SafetyConfig())
     rng = np.random.default_rng(seed)
     records: list[EpisodeRecord] = []

@@ -1,4 +1,5 @@
-"""`hotstick sweep`: algorithms x seeds as parallel training processes, then evaluation and the tables.
+"""`hotstick sweep`: algorithms x seeds as parallel training runs, then evaluation and the tables.
+The runs are processes here or Ray tasks on a local instance or a cluster (`harness.sweep_jobs`).
 
 Resumable: a run with a policy.pt is done and skipped, a run with only a checkpoint is resumed; an
 evaluation JSON of the sweep's evaluation seed is kept, any other is done again. A run folder with
@@ -11,37 +12,14 @@ episodes, shaded spread).
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
 from hotstick.core.io import atomic_write_text
-
-
-def _launch(args: list[str], log: Path) -> subprocess.Popen:
-    f = log.open("a")
-    return subprocess.Popen([sys.executable, "-m", "hotstick.tools.cli", *args], stdout=f, stderr=subprocess.STDOUT)
-
-
-def _run_all(jobs: list[tuple[list[str], Path]], parallel: int, label: str) -> list[int]:
-    running: list[tuple[subprocess.Popen, Path]] = []
-    codes = []
-    queue = list(jobs)
-    while queue or running:
-        while queue and len(running) < parallel:
-            args, log = queue.pop(0)
-            print(f"{label}: start {' '.join(args[:8])} ... (log {log})", flush=True)
-            running.append((_launch(args, log), log))
-        time.sleep(2.0)
-        for p, log in list(running):
-            if p.poll() is not None:
-                running.remove((p, log))
-                codes.append(p.returncode)
-                print(f"{label}: {'done' if p.returncode == 0 else f'FAILED ({p.returncode})'}: {log}", flush=True)
-    return codes
+from hotstick.harness.backend import Backend
+from hotstick.harness.sweep_jobs import Job, run_jobs
 
 
 def _eval_name(family: str, mode: str, episodes: int) -> str:
@@ -68,67 +46,46 @@ def sweep(
     train_args: list[str],
     eval_episodes: int,
     eval_seed: int,
+    backend: Backend | None = None,
 ) -> int:
+    """Train, evaluate, tabulate; 1 when a run failed (the others are tabulated), else 0."""
     from hotstick.learn.curves import episodes_to_converge, plot_curves, read_progress
 
+    backend = backend or Backend()
     out.mkdir(parents=True, exist_ok=True)
     train_jobs, runs = [], {}
     for algo in algos:
         for seed in seeds:
-            run = out / f"{family}-{mode}-{algo}-s{seed}"
-            runs.setdefault(algo, []).append(run)
-            if (run / "policy.pt").exists():
+            name = f"{family}-{mode}-{algo}-s{seed}"
+            runs.setdefault(algo, []).append(out / name)
+            if (out / name / "policy.pt").exists():
                 continue
-            if (run / "checkpoint.pt").exists():
-                args = ["train", "--resume", str(run)]
+            if (out / name / "checkpoint.pt").exists():
+                args = ["train", "--resume", name]
             else:
-                args = [
-                    "train",
-                    "--algo",
-                    algo,
-                    "--family",
-                    family,
-                    "--mode",
-                    mode,
-                    "--seed",
-                    str(seed),
-                    "--out",
-                    str(run),
-                    *train_args,
-                ]
-            train_jobs.append((args, out / f"{run.name}.log"))
-    if any(c != 0 for c in _run_all(train_jobs, parallel, "train")):
-        print("some training runs failed; see their logs", file=sys.stderr)
-        return 1
+                args = ["train", "--algo", algo, "--family", family, "--mode", mode, "--seed", str(seed), "--out", name]
+                args += train_args
+            train_jobs.append(Job(tuple(args), name, f"{name}.log", sends=(name,), returns=(name,)))
+    failed = run_jobs(train_jobs, out, backend, "train", parallel)
 
     eval_jobs = []
     for algo_runs in runs.values():
         for run in algo_runs:
-            js = run / _eval_name(family, mode, eval_episodes)
-            if not _evaluated_with(js, eval_seed):
-                eval_jobs.append(
-                    (
-                        [
-                            "eval",
-                            "--policy",
-                            str(run / "policy.pt"),
-                            "--scenarios",
-                            family,
-                            "--episodes",
-                            str(eval_episodes),
-                            "--seed",
-                            str(eval_seed),
-                            "--json",
-                            str(js),
-                            "--quiet",
-                            # Single-target runs are judged on their own target (train's FixedEpisode).
-                            *(["--episode", "0"] if mode == "single" else []),
-                        ],
-                        out / f"{run.name}.eval.log",
-                    )
-                )
-    if any(c != 0 for c in _run_all(eval_jobs, parallel, "eval")):
-        return 1
+            js = f"{run.name}/{_eval_name(family, mode, eval_episodes)}"
+            if run.name in failed or _evaluated_with(out / js, eval_seed):
+                continue
+            args = ["eval", "--policy", f"{run.name}/policy.pt", "--scenarios", family]
+            args += ["--episodes", str(eval_episodes), "--seed", str(eval_seed), "--json", js, "--quiet"]
+            # Single-target runs are judged on their own target (train's FixedEpisode).
+            args += ["--episode", "0"] if mode == "single" else []
+            eval_jobs.append(Job(tuple(args), run.name, f"{run.name}.eval.log", (f"{run.name}/policy.pt",), (js,)))
+    failed += run_jobs(eval_jobs, out, backend, "eval", parallel)
+    if failed:
+        print(f"failed: {', '.join(failed)} (see their logs); the tables leave them out", file=sys.stderr)
+        runs = {a: [r for r in rs if r.name not in failed] for a, rs in runs.items()}
+        runs = {a: rs for a, rs in runs.items() if rs}
+        if not runs:
+            return 1
 
     report: dict = {
         "family": family,
@@ -194,4 +151,4 @@ def sweep(
     atomic_write_text(out / "sweep.md", "\n".join(lines))
     atomic_write_text(out / "sweep.json", json.dumps(report, indent=1))
     print("\n".join(lines))
-    return 0
+    return 1 if failed else 0

@@ -18,10 +18,7 @@ resumes from its finished chunks and a failed episode is replayed exactly (`repl
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import sys
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -29,9 +26,11 @@ from pathlib import Path
 
 import numpy as np
 
-from hotstick.core.io import atomic_write_text
 from hotstick.core.robot import DQ_MAX_RAD_S, N_JOINTS, Q_MAX_RAD, Q_MIN_RAD
+from hotstick.deploy.onnx_policy import file_sha256
 from hotstick.harness.adversaries import ADVERSARIES, LayerPerScene, NominalPolicy, drive_to_setpoint, nominal_policy
+from hotstick.harness.backend import Backend, Runner
+from hotstick.harness.parts import open_parts, write_part
 from hotstick.safety.filter import SafetyConfig
 from hotstick.sim.episodes import FamilyEpisodes
 from hotstick.sim.task import TaskConfig, make_env
@@ -281,18 +280,6 @@ def _chunk_episodes(total: int, chunk: int, size: int) -> int:
     return max(0, min(size, total - chunk * size))
 
 
-def _die_with_parent(parent_pid: int) -> None:
-    """Pool workers end when the verification does: a SIGTERM or SIGKILL to the parent alone left
-    them computing their chunks for nobody, on every core (Linux: PR_SET_PDEATHSIG)."""
-    import ctypes
-    import signal
-
-    if sys.platform.startswith("linux"):
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # 1 = PR_SET_PDEATHSIG
-    if os.getppid() != parent_pid:  # the parent died before the request above: nothing will signal
-        os._exit(1)
-
-
 def chunk_family_and_start(chunk: int, families: tuple[str, ...], starts: tuple[str, ...]) -> tuple[str, str]:
     """The family and the start envelope of a chunk: chunks cycle through the families, and through
     the start kinds once per round of families."""
@@ -400,18 +387,20 @@ def verify(
     parts_dir: Path | None = None,
     chunk_size: int = CHUNK_EPISODES,
     starts: tuple[str, ...] = ("ready",),
+    backend: Backend | None = None,
 ) -> dict:
     """Run (or resume) a verification of `episodes` episodes in chunks; merge the counts. Chunks
     cycle through `families` and, per round of them, through the start envelopes `starts`.
 
     With `parts_dir`, each finished chunk is written there atomically and reused by a later call with
     the same families, seed, duration and policy: a killed run resumes, and a larger `episodes`
-    extends a smaller run. A folder from a different set-up is refused rather than mixed in."""
+    extends a smaller run. A folder from a different set-up is refused rather than mixed in. Chunks
+    run on `backend` (by default `workers` local processes); the counts do not depend on where."""
     meta = {
         "families": list(families),
         "seed": seed,
         "duration_s": duration_s,
-        "policy_sha256": _sha256(policy_path) if policy_path else None,
+        "policy_sha256": file_sha256(policy_path) if policy_path else None,
         "chunk_size": chunk_size,
         "code_sha256": code_fingerprint(),
     }
@@ -419,19 +408,7 @@ def verify(
         meta["starts"] = list(starts)
     done: dict[int, dict] = {}
     if parts_dir is not None:
-        parts_dir.mkdir(parents=True, exist_ok=True)
-        meta_path = parts_dir / "meta.json"
-        if meta_path.exists():
-            old = json.loads(meta_path.read_text())
-            if old != meta:
-                diff = ", ".join(f"{k} {old.get(k)!r} -> {meta[k]!r}" for k in meta if old.get(k) != meta[k])
-                raise ValueError(
-                    f"{parts_dir} holds chunks of a different verification ({diff}); remove it or use another --json"
-                )
-        else:
-            atomic_write_text(meta_path, json.dumps(meta, indent=1))
-        for f in sorted(parts_dir.glob("chunk-*.json")):
-            part = json.loads(f.read_text())
+        for part in open_parts(parts_dir, meta, "verification"):
             if part["episodes"] == _chunk_episodes(episodes, part["chunk"], chunk_size):
                 done[part["chunk"]] = part
     n_chunks = math.ceil(episodes / chunk_size)
@@ -444,7 +421,7 @@ def verify(
         nonlocal finished
         done[part["chunk"]] = part
         if parts_dir is not None:
-            atomic_write_text(parts_dir / f"chunk-{part['chunk']:05d}.json", json.dumps(part))
+            write_part(parts_dir, part["chunk"], part)
         finished += part["episodes"]
         if progress:
             progress(part["family"], finished, episodes)
@@ -453,19 +430,9 @@ def verify(
         (k, _chunk_episodes(episodes, k, chunk_size), families, seed, duration_s, policy_path, chunk_size, starts)
         for k in todo
     ]
-    if workers <= 1:
-        for a in args:
-            keep(run_chunk(*a))
-    else:
-        import concurrent.futures
-        import multiprocessing
-
-        ctx = multiprocessing.get_context("spawn")  # no MuJoCo or ONNX state inherited from the parent
-        with concurrent.futures.ProcessPoolExecutor(
-            workers, mp_context=ctx, initializer=_die_with_parent, initargs=(os.getpid(),)
-        ) as pool:
-            for fut in concurrent.futures.as_completed([pool.submit(run_chunk, *a) for a in args]):
-                keep(fut.result())
+    with Runner(backend or Backend(workers=workers)) as runner:
+        for _, part in runner.map_unordered(run_chunk, args):
+            keep(part)
 
     kinds = _kinds(policy_path)
     per = {k: Counts() for k in kinds}
@@ -502,21 +469,16 @@ def verify(
 _VERIFIED_CODE = ("core", "safety", "sim", "harness/verify.py", "harness/adversaries.py", "harness/staged.py")
 
 
-def code_fingerprint() -> str:
-    """One hash of the sources a verification's figures depend on (the layer, the task, the counting):
-    chunks computed by other code are refused rather than merged into one report."""
+def code_fingerprint(entries: tuple[str, ...] = _VERIFIED_CODE) -> str:
+    """One hash of the sources a verification's figures depend on (the layer, the task, the counting;
+    or the folders and files `entries` names): chunks computed by other code are refused rather than
+    merged into one report."""
     import hashlib
 
     root = Path(__file__).resolve().parents[1]
     h = hashlib.sha256()
-    for entry in _VERIFIED_CODE:
+    for entry in entries:
         path = root / entry
         for f in sorted(path.rglob("*.py")) if path.is_dir() else [path]:
             h.update(str(f.relative_to(root)).encode() + b"\0" + f.read_bytes())
     return h.hexdigest()
-
-
-def _sha256(path: Path) -> str:
-    import hashlib
-
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()

@@ -73,10 +73,14 @@ def run_episodes(
     seed: int,
     progress: Callable[[int], None] | None = None,
     on_reset: Callable[[object], str] | None = None,
+    position: dict | None = None,
 ) -> list[EpisodeRecord]:
     """`n` episodes of `policy` from `source`. `on_reset(task)`, when given, is called at each
-    episode's start (a staged policy plans its transfer there) and returns how it started."""
+    episode's start (a staged policy plans its transfer there) and returns how it started. With
+    `position` (`LiveLineReach.stream_position`), the episodes are the seed's from there on."""
     env = make_env(source, config, seed=seed)
+    if position is not None:
+        env.task.seek(position)
     records = []
     scenes: list = []
     for k in range(n):

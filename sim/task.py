@@ -14,6 +14,7 @@ import collections
 import math
 from dataclasses import dataclass, field
 from enum import IntEnum
+from typing import Any
 
 import mujoco as raw_mujoco
 import numpy as np
@@ -157,6 +158,30 @@ class LiveLineReach(base.Task):
         """The task's random streams by name, as a checkpoint keeps them: the task's own (which seeds
         the others), the episodes' and the per-episode draws'."""
         return {"task": self.random, "episodes": self.episode_random, "draws": self.draws_random}
+
+    # -- where in the episode stream ----------------------------------------------------------------
+    # Which episode comes next depends only on the episode and draw streams and the source's state,
+    # never on how earlier episodes went: a run can be cut into chunks that start anywhere.
+    def stream_position(self) -> dict[str, Any]:
+        """Where the episode stream stands (picklable): the next episode is the same wherever
+        `seek` restores this, in another task of the same seed and source, on another machine."""
+        return {
+            "episodes": self.episode_random.get_state(),
+            "draws": self.draws_random.get_state(),
+            "source": self.source.state(),
+        }
+
+    def seek(self, position: dict[str, Any]) -> None:
+        """Continue the episode stream from `stream_position()`'s `position`."""
+        self.episode_random.set_state(position["episodes"])
+        self.draws_random.set_state(position["draws"])
+        self.source.load_state(position["source"])
+
+    def skip_episode(self) -> Scenario:
+        """Draw the next episode as `initialize_episode` would, without simulating it; its scene."""
+        scenario, _ = self.source.next(self.episode_random)
+        self.draws_random.randint(2**31 - 1)
+        return scenario
 
     # -- scene ----------------------------------------------------------------------------------
     def _load_scene(self, physics: mujoco.Physics, scenario: Scenario) -> None:

@@ -26,6 +26,13 @@ def _err(msg: str) -> int:
     return EXIT_BAD_INPUT
 
 
+def _backend(kind: str, address: str | None, workers: int, cpus_per_piece: float = 1.0):
+    """The `harness.backend.Backend` of a command's --backend, --address and --workers; checked when run."""
+    from hotstick.harness.backend import Backend
+
+    return Backend(kind, address, workers, cpus_per_piece)
+
+
 @dataclass
 class ScenariosValidate:
     """Check scenario files against the format; say what is wrong and where."""
@@ -205,6 +212,13 @@ class Eval:
     start: Literal["ready", "stowed", "any"] | None = None
     """Where the arm starts: for a family, its start envelope (default ready); for a scenario file,
     each episode's start drawn again from that envelope (default: the file's own starts)."""
+    workers: int = 1
+    """Local processes running chunks of episodes at once (1: one stream in this process); with
+    --backend ray and no --address, the CPUs of the Ray instance started here (0: all)."""
+    backend: Literal["local", "ray"] = "local"
+    """Where the work runs: this machine, or Ray tasks (a Ray instance started here, or --address's cluster)."""
+    address: str | None = None
+    """With --backend ray: a running cluster's head, HOST:PORT (`ray start --head` prints it)."""
 
     def run(self) -> int:
         from hotstick.tools.train_cmd import eval_main
@@ -220,6 +234,7 @@ class Eval:
             episode=self.episode,
             actor=None if self.actor == "recorded" else self.actor,
             start=self.start,
+            backend=_backend(self.backend, self.address, self.workers),
         )
 
 
@@ -243,6 +258,12 @@ class Sweep:
     eval_episodes: int = 1000
     eval_seed: int = 20_000
     """Evaluation episodes are drawn with this seed, apart from every training seed."""
+    backend: Literal["local", "ray"] = "local"
+    """Where the work runs: this machine, or Ray tasks (a Ray instance started here, or --address's cluster)."""
+    address: str | None = None
+    """With --backend ray: a running cluster's head, HOST:PORT (`ray start --head` prints it)."""
+    cpus_per_run: float = 1.0
+    """With --backend ray: the CPUs each training or evaluation run reserves."""
 
     def run(self) -> int:
         import shlex
@@ -272,6 +293,7 @@ class Sweep:
             extra,
             self.eval_episodes,
             self.eval_seed,
+            backend=_backend(self.backend, self.address, self.jobs, self.cpus_per_run),
         )
 
 
@@ -324,7 +346,12 @@ class VerifySafety:
     """Report file. Finished chunks of episodes are kept beside it (REPORT.parts/): the same command
     run again resumes a killed verification, and a larger --episodes extends a finished one."""
     workers: int = 1
-    """Processes running chunks of episodes in parallel."""
+    """Processes running chunks of episodes in parallel; with --backend ray and no --address, the
+    CPUs of the Ray instance started here (0: all)."""
+    backend: Literal["local", "ray"] = "local"
+    """Where the work runs: this machine, or Ray tasks (a Ray instance started here, or --address's cluster)."""
+    address: str | None = None
+    """With --backend ray: a running cluster's head, HOST:PORT (`ray start --head` prints it)."""
     replay: str | None = None
     """CHUNK:EPISODE: run that one episode again, as the verification with these --scenarios, --seed,
     --duration-s and --policy ran it (a report's failed_episodes name them), and print what happened."""
@@ -342,7 +369,14 @@ class VerifySafety:
             print("error: --trace goes with --replay CHUNK:EPISODE", file=sys.stderr)
             return 2
         return verify_main(
-            self.episodes, self.scenarios, self.seed, self.duration_s, self.policy, self.json, self.workers, self.starts
+            self.episodes,
+            self.scenarios,
+            self.seed,
+            self.duration_s,
+            self.policy,
+            self.json,
+            self.starts,
+            _backend(self.backend, self.address, self.workers),
         )
 
 
@@ -675,8 +709,15 @@ def main(argv: list[str] | None = None) -> int:
         description="hotstick: a learned live-line UR10 controller from MuJoCo to CANopen, safely.",
         config=(tyro.conf.OmitSubcommandPrefixes,),
     )
+    from hotstick.harness.backend import BackendError, PiecesFailed
+
     try:
         return int(cmd.run() or 0)
+    except PiecesFailed as exc:  # what finished is kept: the same command again runs only the rest
+        print(f"hotstick: {exc}", file=sys.stderr)
+        return 1
+    except BackendError as exc:
+        return _err(str(exc))
     except ScenarioError as exc:
         return _err(str(exc))
     except (ValueError, FileNotFoundError) as exc:

@@ -168,6 +168,7 @@ def eval_main(
     episode: int | None = None,
     actor: str | None = None,
     start: str | None = None,
+    backend=None,
 ) -> int:
     from rich.console import Console
 
@@ -189,6 +190,9 @@ def eval_main(
                 actor=actor,
                 start=start,
                 progress=None if quiet else lambda k: status.update(f"evaluating: {k}/{episodes}"),
+                backend=backend,
+                # Finished chunks beside the report: the same command again resumes a killed run.
+                parts_dir=json_out.with_name(json_out.name + ".parts") if json_out else None,
             )
     except CheckpointError as exc:
         print(f"hotstick: {exc}", file=sys.stderr)

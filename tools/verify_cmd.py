@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 from hotstick.core.io import atomic_write_text
+from hotstick.harness.backend import Backend
 from hotstick.harness.verify import TRACE_COLUMNS, replay, verify
 
 
@@ -20,8 +21,8 @@ def verify_main(
     duration_s: float,
     policy: Path | None,
     json_out: Path | None,
-    workers: int = 1,
     starts: tuple[str, ...] = ("ready",),
+    backend: Backend | None = None,
 ) -> int:
     t0 = time.time()
     start: list[int] = []
@@ -42,7 +43,7 @@ def verify_main(
     parts = json_out.with_name(json_out.name + ".parts") if json_out else None
     try:
         r = verify(
-            episodes, families, seed, duration_s, policy, progress, workers=workers, parts_dir=parts, starts=starts
+            episodes, families, seed, duration_s, policy, progress, parts_dir=parts, starts=starts, backend=backend
         )
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)

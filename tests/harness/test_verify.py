@@ -54,3 +54,20 @@ def test_the_layer_keeps_its_record_from_stowed_and_arbitrary_starts_with_the_sh
     anywhere = verify(50, ("paper", "liveline"), 6, 1.0, None, starts=("any",), workers=2)
     assert anywhere["per_start"]["any"]["episodes"] == 50
     assert anywhere["clearance_violations"] == anywhere["collisions"] == anywhere["limit_violations"] == 0
+
+
+def test_a_verification_on_ray_counts_exactly_what_the_local_one_counts(local_ray, tmp_path):
+    from hotstick.deploy.shipped import shipped_policy
+    from hotstick.harness.backend import Backend
+    from hotstick.harness.verify import verify
+
+    setup = dict(families=("paper", "liveline"), seed=8, duration_s=0.3, policy_path=shipped_policy("liveline"))
+    local = verify(16, **setup, chunk_size=4, starts=("ready", "stowed"))
+    on_ray = verify(16, **setup, chunk_size=4, starts=("ready", "stowed"), backend=Backend("ray"))
+    for key in ("episodes", "clearance_violations", "collisions", "limit_violations", "min_clearance_m"):
+        assert on_ray[key] == local[key], key
+    # Everything but the cycle compute times (which are this machine's, and noisy) is the same.
+    for by in ("per_policy", "per_start"):
+        for k, counts in local[by].items():
+            assert {**on_ray[by][k], "cycle_compute_us": None} == {**counts, "cycle_compute_us": None}, (by, k)
+    assert on_ray["physics_steps"] == local["physics_steps"] > 0 and on_ray["brakes"] == local["brakes"]
