@@ -46,8 +46,8 @@ class Backend:
     """A running Ray cluster's head, HOST:PORT (`ray start --head` prints it), or "auto"; None with
     kind ray starts a Ray instance in this process for the length of the command."""
     workers: int = 1
-    """local: processes running pieces at once (1: in this process). ray without an address: the
-    CPUs of the Ray instance started here (0: all of this machine's)."""
+    """local: processes running pieces at once (1: in this process). ray without an address: more
+    than 1 limits the Ray instance started here to that many CPUs (else it has all of them)."""
     cpus_per_piece: float = 1.0
     """The CPUs Ray reserves for each piece."""
 
@@ -106,7 +106,7 @@ def connect_ray(backend: Backend):
     if backend.address is not None:
         ray.init(address=backend.address, **kwargs)
     else:
-        ray.init(num_cpus=backend.workers or None, **kwargs)
+        ray.init(num_cpus=backend.workers if backend.workers > 1 else None, **kwargs)
     return ray, True
 
 

@@ -214,7 +214,7 @@ class Eval:
     each episode's start drawn again from that envelope (default: the file's own starts)."""
     workers: int = 1
     """Local processes running chunks of episodes at once (1: one stream in this process); with
-    --backend ray and no --address, the CPUs of the Ray instance started here (0: all)."""
+    --backend ray and no --address, more than 1 limits the Ray instance started here to that many CPUs."""
     backend: Literal["local", "ray"] = "local"
     """Where the work runs: this machine, or Ray tasks (a Ray instance started here, or --address's cluster)."""
     address: str | None = None
@@ -346,8 +346,8 @@ class VerifySafety:
     """Report file. Finished chunks of episodes are kept beside it (REPORT.parts/): the same command
     run again resumes a killed verification, and a larger --episodes extends a finished one."""
     workers: int = 1
-    """Processes running chunks of episodes in parallel; with --backend ray and no --address, the
-    CPUs of the Ray instance started here (0: all)."""
+    """Processes running chunks of episodes in parallel; with --backend ray and no --address, more
+    than 1 limits the Ray instance started here to that many CPUs."""
     backend: Literal["local", "ray"] = "local"
     """Where the work runs: this machine, or Ray tasks (a Ray instance started here, or --address's cluster)."""
     address: str | None = None
