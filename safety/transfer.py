@@ -12,7 +12,9 @@ handoff pose inside that envelope along a path planned here, then the policy tak
   against energized conductors at MAD + position uncertainty + the filter's margin, arm and tool
   against obstacles, the ground, other conductors and the arm itself) holds `clearance_extra_m` more
   than the filter needs, and a segment is clear when configurations no more than `step_rad` apart
-  along it are. The extra keeps the path out of the layer's way: the filter does not bend it.
+  along it are. The extra keeps the path out of the layer's way: the filter does not bend it. Where
+  no path keeps it (a passage between two posts), the smaller `fallback_extras_m` are tried in turn;
+  the filter's own requirements hold along every path.
 - `Transfer`: the nominal joint velocity each cycle, pursuing a point a little ahead on the path at
   `speed_fraction` of the joints' limits, slowing into the handoff pose; None once there.
 - `start_problem`: a start configuration outside the joint range, in contact or inside a clearance,
@@ -24,6 +26,7 @@ command; the layer still filters, smooths and monitors every transfer setpoint.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 from dataclasses import dataclass
 from enum import Enum
@@ -106,6 +109,9 @@ class TransferConfig:
 
     clearance_extra_m: float = 0.03
     """Kept beyond every row's requirement in the filter along the whole path."""
+    fallback_extras_m: tuple[float, ...] = (0.01,)
+    """Smaller extras tried in turn when no path keeps `clearance_extra_m`: a passage between posts
+    narrower than that, which the filter's own requirements still allow."""
     step_rad: float = 0.04
     """Largest joint change between two configurations checked along a segment."""
     extend_rad: float = 0.4
@@ -196,12 +202,16 @@ class JointSpacePlanner:
         self.rows = rows
         self.cfg = config or TransferConfig()
         self.safety = safety or SafetyConfig()
-        # The extra is asked against hazards and the ground; the arm's own links keep the filter's
-        # margin only (a wrist beside the forearm has no more room than that in many poses).
-        extra = np.where(rows.is_self_row, 0.0, self.cfg.clearance_extra_m)
-        self._wanted = np.where(rows.active, rows.d_min + extra, -np.inf)
-        self._need = self._wanted
+        self._extra_m = self.cfg.clearance_extra_m
+        self._wanted = self._need = self._wanted_with(self._extra_m)
         self.checks = 0
+
+    def _wanted_with(self, extra_m: float) -> np.ndarray:
+        """Each row's requirement plus `extra_m`. The extra is asked against hazards and the ground;
+        the arm's own links keep the filter's margin only (a wrist beside the forearm has no more
+        room than that in many poses)."""
+        extra = np.where(self.rows.is_self_row, 0.0, extra_m)
+        return np.where(self.rows.active, self.rows.d_min + extra, -np.inf)
 
     def _distances(self, q_rad: np.ndarray) -> np.ndarray:
         """Each row's distance at q; +inf for a row no motion changes (the shoulder capsule's height
@@ -240,7 +250,7 @@ class JointSpacePlanner:
         inside the filter's requirements: its centre when that keeps the extra on every row, else the
         best of `handoff_tries` drawn inside it (None when none meets the requirements at all)."""
         centre = ready_copy_near(q_start_rad)
-        if self._slack(centre) >= self.cfg.clearance_extra_m:
+        if self._slack(centre) >= self._extra_m:
             return centre
         best, best_slack = None, 0.0
         for _ in range(self.cfg.handoff_tries):
@@ -248,7 +258,7 @@ class JointSpacePlanner:
             slack = self._slack(q)
             if slack > best_slack:
                 best, best_slack = q, slack
-                if slack >= self.cfg.clearance_extra_m:
+                if slack >= self._extra_m:
                     break
         return best
 
@@ -258,11 +268,21 @@ class JointSpacePlanner:
         q0 = np.asarray(q_start_rad, float).copy()
         if in_ready_envelope(q0):
             return TransferPlan(PlanStatus.IN_ENVELOPE, q0[None], 0)
-        rng = np.random.default_rng(self.cfg.seed)
         if start_problem(self.rows, q0, self.safety) is not None:
             return TransferPlan(PlanStatus.START_BLOCKED, np.zeros((0, N_JOINTS)), self.checks)
         if wound_past_a_fold(q0) is not None:
             return TransferPlan(PlanStatus.WOUND, np.zeros((0, N_JOINTS)), self.checks)
+        for extra_m in (self.cfg.clearance_extra_m, *self.cfg.fallback_extras_m):
+            plan = self._plan_keeping(q0, extra_m, np.random.default_rng(self.cfg.seed))
+            if plan.status != PlanStatus.NO_PATH:
+                break
+        self._extra_m, self._wanted = self.cfg.clearance_extra_m, self._wanted_with(self.cfg.clearance_extra_m)
+        return dataclasses.replace(plan, checks=self.checks)
+
+    def _plan_keeping(self, q0: np.ndarray, extra_m: float, rng: np.random.Generator) -> TransferPlan:
+        """The plan with every row kept `extra_m` beyond its requirement (see `plan`)."""
+        self._extra_m, self._wanted = extra_m, self._wanted_with(extra_m)
+        self._need = self._wanted
         goal = self.handoff_pose(q0, rng)
         if goal is None:
             return TransferPlan(PlanStatus.NO_HANDOFF, np.zeros((0, N_JOINTS)), self.checks)

@@ -1,5 +1,7 @@
 """The planned transfer from a start outside the ready envelope: refusals, the plan, its following."""
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -105,3 +107,35 @@ def test_the_follower_reaches_the_handoff_at_its_speed_and_then_hands_over(plann
         assert steps < 10_000
     assert np.max(np.abs(q - plan.waypoints_rad[-1])) < follow.cfg.arrive_rad
     assert follow.command(q) is None and follow.done
+
+
+def test_where_no_path_keeps_the_full_extra_a_narrower_one_the_filter_allows_is_taken():
+    # Episode 90 of the paper family's held-out stream with stowed starts: two posts leave no passage
+    # into the ready envelope that keeps 30 mm beyond the filter's requirements; 10 mm does.
+    from hotstick.safety.transfer import TransferConfig
+    from hotstick.sim.episodes import FamilyEpisodes
+    from hotstick.sim.task import make_env
+
+    env = make_env(FamilyEpisodes("paper", start="stowed"), seed=30000)
+    for _ in range(90):
+        env.task.skip_episode()
+    env.reset()
+    task = env.task
+    rows = filter_rows(
+        task.kinematics, task.surveyed, task.scenario.position_uncertainty_m, task.target_conductor, SafetyConfig()
+    )
+    q0 = task.episode.q0_rad
+    assert JointSpacePlanner(rows, TransferConfig(fallback_extras_m=())).plan(q0).status == PlanStatus.NO_PATH
+    plan = JointSpacePlanner(rows).plan(q0)
+    assert plan.status == PlanStatus.OK and in_ready_envelope(plan.waypoints_rad[-1])
+
+    def distances(q):
+        d, jac = rows.evaluate(q)
+        return np.where(rows.active & (np.abs(jac).max(axis=1) > 1e-9), d, np.inf)
+
+    # Along the whole path every row keeps the filter's requirement (or, tighter at an end, that end's).
+    ends = np.minimum(distances(plan.waypoints_rad[0]), distances(plan.waypoints_rad[-1])) - 1e-4
+    need = np.minimum(rows.d_min, ends)
+    for a, b in itertools.pairwise(plan.waypoints_rad):
+        for f in np.linspace(0, 1, 40):
+            assert np.all(distances(a + f * (b - a)) >= need - 1e-9)
