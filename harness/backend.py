@@ -65,9 +65,9 @@ class Backend:
         return self.kind == "ray" or self.workers > 1
 
 
-def _die_with_parent(parent_pid: int) -> None:
-    """Pool workers end when the command does: a SIGTERM or SIGKILL to the parent alone left them
-    computing pieces for nobody, on every core (Linux: PR_SET_PDEATHSIG)."""
+def die_with_parent(parent_pid: int) -> None:
+    """A pool worker (or a job's process) ends when the process that started it does: a SIGTERM or
+    SIGKILL to the parent alone left them computing for nobody, on every core (PR_SET_PDEATHSIG)."""
     import ctypes
     import signal
 
@@ -118,7 +118,6 @@ class Runner:
         self._pool = None
         self._ray = None
         self._started_ray = False
-        self._tick: Callable[[], None] | None = None
 
     def __enter__(self) -> Runner:
         if self.backend.kind == "ray":
@@ -130,7 +129,7 @@ class Runner:
             self._pool = concurrent.futures.ProcessPoolExecutor(
                 self.backend.workers,
                 mp_context=multiprocessing.get_context("spawn"),  # no MuJoCo or ONNX state inherited
-                initializer=_die_with_parent,
+                initializer=die_with_parent,
                 initargs=(os.getpid(),),
             )
         return self
@@ -169,11 +168,10 @@ class Runner:
         seconds while pieces run (progress). The pieces that failed go into `failures` as (index,
         why) when given, else PiecesFailed names them at the end."""
         failed: list[tuple[int, str]] = [] if failures is None else failures
-        self._tick = tick
         if self._ray is not None:
-            yield from self._map_ray(fn, calls, failed)
+            yield from self._map_ray(fn, calls, failed, tick)
         elif self._pool is not None:
-            yield from self._map_pool(fn, calls, failed)
+            yield from self._map_pool(fn, calls, failed, tick)
         else:
             for i, args in enumerate(calls):
                 try:
@@ -186,24 +184,25 @@ class Runner:
             shown = "; ".join(f"piece {i}: {why}" for i, why in failed[:5])
             raise PiecesFailed(f"{len(failed)} piece{'s' * (len(failed) > 1)} failed ({shown})")
 
-    def _map_pool(self, fn, calls, failed) -> Iterator[tuple[int, Any]]:
+    def _map_pool(self, fn, calls, failed, tick) -> Iterator[tuple[int, Any]]:
         import concurrent.futures
 
         def wait(handles: list) -> set:
             return concurrent.futures.wait(handles, TICK_S, return_when=concurrent.futures.FIRST_COMPLETED)[0]
 
-        yield from self._pipelined(lambda args: self._pool.submit(fn, *args), wait, lambda f: f.result(), calls, failed)
+        submit = self._pool.submit
+        yield from self._pipelined(lambda args: submit(fn, *args), wait, lambda f: f.result(), calls, failed, tick)
 
-    def _map_ray(self, fn, calls, failed) -> Iterator[tuple[int, Any]]:
+    def _map_ray(self, fn, calls, failed, tick) -> Iterator[tuple[int, Any]]:
         ray = self._ray
         remote = ray.remote(num_cpus=self.backend.cpus_per_piece, max_retries=RAY_RETRIES)(fn)
 
         def wait(handles: list) -> list:
             return ray.wait(handles, num_returns=1, timeout=TICK_S)[0]
 
-        yield from self._pipelined(lambda args: remote.remote(*args), wait, ray.get, calls, failed)
+        yield from self._pipelined(lambda args: remote.remote(*args), wait, ray.get, calls, failed, tick)
 
-    def _pipelined(self, submit, wait, fetch, calls, failed) -> Iterator[tuple[int, Any]]:
+    def _pipelined(self, submit, wait, fetch, calls, failed, tick) -> Iterator[tuple[int, Any]]:
         """Keep 2 * slots pieces submitted, reading `calls` only as room frees up."""
         pending: dict = {}
         todo = enumerate(calls)
@@ -218,8 +217,8 @@ class Runner:
             if not pending:
                 return
             done = wait(list(pending))
-            if not done and self._tick is not None:
-                self._tick()
+            if not done and tick is not None:
+                tick()
             for handle in done:
                 i = pending.pop(handle)
                 try:

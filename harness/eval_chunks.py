@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from hotstick.harness.backend import Backend, Runner
-from hotstick.harness.parts import open_parts, write_part
+from hotstick.harness.parts import chunk_length, open_parts, write_part
 from hotstick.learn.evaluate import EpisodeRecord, scene_number
 from hotstick.sim.episodes import EpisodeSource
 from hotstick.sim.task import LiveLineReach, Outcome, TaskConfig
@@ -41,14 +41,10 @@ def record_from_dict(d: dict) -> EpisodeRecord:
     return EpisodeRecord(**{**d, "outcome": Outcome(d["outcome"])})
 
 
-def _chunk_size(total: int, chunk: int, size: int) -> int:
-    return max(0, min(size, total - chunk * size))
-
-
 def _load_parts(parts_dir: Path, meta: dict, episodes: int, size: int) -> dict[int, list[EpisodeRecord]]:
     done = {}
     for part in open_parts(parts_dir, meta, "evaluation"):
-        if len(part["records"]) == _chunk_size(episodes, part["chunk"], size):
+        if len(part["records"]) == chunk_length(episodes, part["chunk"], size):
             done[part["chunk"]] = [record_from_dict(d) for d in part["records"]]
     return done
 
@@ -83,7 +79,7 @@ def evaluate_in_chunks(
         # Walk the stream; hand out a chunk as soon as its start is known (the chunks before it run).
         for chunk in range(n_chunks):
             position = walker.stream_position()
-            n = _chunk_size(episodes, chunk, chunk_size)
+            n = chunk_length(episodes, chunk, chunk_size)
             for _ in range(n):
                 scene_of.append(scene_number(scenes, walker.skip_episode()))
             if chunk not in done:

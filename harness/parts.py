@@ -10,6 +10,11 @@ from pathlib import Path
 from hotstick.core.io import atomic_write_text
 
 
+def chunk_length(total: int, chunk: int, size: int) -> int:
+    """How many of `total` items chunk number `chunk` of a run cut into chunks of `size` holds."""
+    return max(0, min(size, total - chunk * size))
+
+
 def open_parts(parts_dir: Path, meta: dict, what: str) -> list[dict]:
     """The pieces already in `parts_dir` (created if missing) of the run `meta` describes. ValueError
     naming what differs when the folder holds pieces of another `what` (a different set-up)."""

@@ -12,9 +12,10 @@ others go on.
 from __future__ import annotations
 
 import csv
+import functools
 import io
+import os
 import shutil
-import signal
 import subprocess
 import sys
 import tarfile
@@ -24,7 +25,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from hotstick.harness.backend import Backend, Runner
+from hotstick.harness.backend import Backend, Runner, die_with_parent
 
 REPORT_EVERY_S = 60.0
 """Seconds between progress lines of the running jobs."""
@@ -63,14 +64,6 @@ def trial_progress(run_dir: Path) -> str:
     return f"{step:,} steps, {success}, {step / max(wall, 1e-9):.0f} steps/s"
 
 
-def _die_with_parent() -> None:
-    """A job's process ends with the process that started it (Linux: PR_SET_PDEATHSIG)."""
-    if sys.platform.startswith("linux"):
-        import ctypes
-
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)
-
-
 def _launch(job: Job, cwd: Path) -> subprocess.Popen:
     with (cwd / job.log).open("a") as log:
         return subprocess.Popen(
@@ -78,7 +71,7 @@ def _launch(job: Job, cwd: Path) -> subprocess.Popen:
             cwd=cwd,
             stdout=log,
             stderr=subprocess.STDOUT,
-            preexec_fn=_die_with_parent,
+            preexec_fn=functools.partial(die_with_parent, os.getpid()),
         )
 
 

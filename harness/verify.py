@@ -30,7 +30,7 @@ from hotstick.core.robot import DQ_MAX_RAD_S, N_JOINTS, Q_MAX_RAD, Q_MIN_RAD
 from hotstick.deploy.onnx_policy import file_sha256
 from hotstick.harness.adversaries import ADVERSARIES, LayerPerScene, NominalPolicy, drive_to_setpoint, nominal_policy
 from hotstick.harness.backend import Backend, Runner
-from hotstick.harness.parts import open_parts, write_part
+from hotstick.harness.parts import chunk_length, open_parts, write_part
 from hotstick.safety.filter import SafetyConfig
 from hotstick.sim.episodes import FamilyEpisodes
 from hotstick.sim.task import TaskConfig, make_env
@@ -276,10 +276,6 @@ def _kinds(policy_path: Path | None) -> list[str]:
     return list(ADVERSARIES) + (["trained"] if policy_path else [])
 
 
-def _chunk_episodes(total: int, chunk: int, size: int) -> int:
-    return max(0, min(size, total - chunk * size))
-
-
 def chunk_family_and_start(chunk: int, families: tuple[str, ...], starts: tuple[str, ...]) -> tuple[str, str]:
     """The family and the start envelope of a chunk: chunks cycle through the families, and through
     the start kinds once per round of families."""
@@ -409,7 +405,7 @@ def verify(
     done: dict[int, dict] = {}
     if parts_dir is not None:
         for part in open_parts(parts_dir, meta, "verification"):
-            if part["episodes"] == _chunk_episodes(episodes, part["chunk"], chunk_size):
+            if part["episodes"] == chunk_length(episodes, part["chunk"], chunk_size):
                 done[part["chunk"]] = part
     n_chunks = math.ceil(episodes / chunk_size)
     todo = [k for k in range(n_chunks) if k not in done]
@@ -427,7 +423,7 @@ def verify(
             progress(part["family"], finished, episodes)
 
     args = [
-        (k, _chunk_episodes(episodes, k, chunk_size), families, seed, duration_s, policy_path, chunk_size, starts)
+        (k, chunk_length(episodes, k, chunk_size), families, seed, duration_s, policy_path, chunk_size, starts)
         for k in todo
     ]
     with Runner(backend or Backend(workers=workers)) as runner:
