@@ -23,7 +23,7 @@ lint: $(VENV)/.installed
 	$(VENV)/bin/ruff check . && $(VENV)/bin/ruff format --check .
 
 bench: $(VENV)/.installed
-	$(PY) tools/bench_env.py
+	$(VENV)/bin/hotstick bench all --json bench
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

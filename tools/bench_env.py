@@ -5,7 +5,7 @@ and returns joint positions. The difference is the task's own work (observation,
 contacts, reward), reported as a share of the whole step. Blocks of both run interleaved in one
 process so that machine noise hits both alike.
 
-    python tools/bench_env.py            (or: hotstick bench env)
+    python tools/bench_env.py [--steps 2000] [--repeats 5] [--json FILE]   (or: hotstick bench env)
 """
 
 from __future__ import annotations
@@ -15,6 +15,8 @@ import sys
 import time
 
 import numpy as np
+
+from hotstick.tools.bench_common import MachineWatch, write_bench_json
 
 
 def _bare_env(scenario, control_timestep_s: float, time_limit_s: float):
@@ -59,9 +61,19 @@ def _time_steps(env, n: int, rng: np.random.Generator) -> np.ndarray:
     return out
 
 
-def main(steps: int = 2000, repeats: int = 5, scenario_name: str = "liveline") -> int:
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
     from hotstick.sim.episodes import ListedEpisodes, default_scenario
     from hotstick.sim.task import TaskConfig, make_env
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=2000, help="control steps per measured block")
+    ap.add_argument("--repeats", type=int, default=5, help="blocks per variant, interleaved")
+    ap.add_argument("--scenario", default="liveline")
+    ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    args = ap.parse_args(argv)
+    steps, repeats, scenario_name = args.steps, args.repeats, args.scenario
 
     scenario = default_scenario(scenario_name)
     cfg = TaskConfig()
@@ -73,12 +85,14 @@ def main(steps: int = 2000, repeats: int = 5, scenario_name: str = "liveline") -
     rng = np.random.default_rng(0)
     _time_steps(task_env, 200, rng), _time_steps(clip_env, 200, rng), _time_steps(bare_env, 200, rng)  # warm up
     task_t, clip_t, bare_t = [], [], []
-    for _ in range(repeats):
-        task_t.append(_time_steps(task_env, steps, rng))
-        clip_t.append(_time_steps(clip_env, steps, rng))
-        bare_t.append(_time_steps(bare_env, steps, rng))
+    with MachineWatch() as watch:
+        for _ in range(repeats):
+            task_t.append(_time_steps(task_env, steps, rng))
+            clip_t.append(_time_steps(clip_env, steps, rng))
+            bare_t.append(_time_steps(bare_env, steps, rng))
     task_t, clip_t, bare_t = (np.concatenate(t) * 1e6 for t in (task_t, clip_t, bare_t))
     substeps = round(cfg.control_timestep_s / task_env.physics.timestep())
+    print(watch.line())
     print(f"scenario {scenario.name}: {substeps} physics substeps of {task_env.physics.timestep() * 1e3:g} ms a step")
     print(f"{'variant':<22}{'median us':>11}{'p99 us':>10}{'steps/s':>10}")
     variants = (("LiveLineReach", task_t), ("  acceleration clip", clip_t), ("bare dm_env", bare_t))
@@ -88,6 +102,16 @@ def main(steps: int = 2000, repeats: int = 5, scenario_name: str = "liveline") -
     share = (med_task - med_bare) / med_task
     print(f"ratio task/bare (median): {med_task / med_bare:.3f}; task's own work: {share * 100:.1f} % of a step")
     print(f"ratio jerk-limited/acceleration clip (median): {med_task / med_clip:.3f}")
+    figures = {
+        "scenario": scenario.name,
+        "task_us_median": float(med_task),
+        "task_us_p99": float(np.percentile(task_t, 99)),
+        "acceleration_clip_us_median": float(med_clip),
+        "bare_us_median": float(med_bare),
+        "bare_us_p99": float(np.percentile(bare_t, 99)),
+        "task_over_bare": float(med_task / med_bare),
+    }
+    write_bench_json(args.json, "env", figures, watch)
     return 0
 
 

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hotstick.tools.bench_common import MachineWatch, write_bench_json
+
 
 def _numpy_forward(actor):
     """The actor as plain numpy: normalize, clip, (Linear, ReLU)*, Linear, tanh, scale."""
@@ -49,6 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--calls", type=int, default=5000)
     ap.add_argument("--blocks", type=int, default=5)
+    ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     torch.manual_seed(0)
@@ -77,26 +80,31 @@ def main(argv: list[str] | None = None) -> int:
         for f in variants.values():  # warm up
             for i in range(200):
                 f(obs[i % 256])
-        for _ in range(args.blocks):
-            for k, f in variants.items():
-                t = np.empty(args.calls)
-                for i in range(args.calls):
-                    o = obs[i % 256]
-                    t0 = time.perf_counter()
-                    f(o)
-                    t[i] = time.perf_counter() - t0
-                times[k].append(t * 1e6)
+        with MachineWatch() as watch:
+            for _ in range(args.blocks):
+                for k, f in variants.items():
+                    t = np.empty(args.calls)
+                    for i in range(args.calls):
+                        o = obs[i % 256]
+                        t0 = time.perf_counter()
+                        f(o)
+                        t[i] = time.perf_counter() - t0
+                    times[k].append(t * 1e6)
+    print(watch.line())
     print(f"actor {LAYOUT.size} -> {' -> '.join(map(str, hidden))} -> 6, one observation per call, 1 thread")
     print(f"{'variant':<13}{'median us':>10}{'p99 us':>9}{'max us':>9}")
-    med = {}
+    med, figures = {}, {}
     for k, blocks in times.items():
         t = np.concatenate(blocks)
         med[k] = np.median(t)
+        key = k.replace(" eager", "").replace("onnxruntime", "onnx")
+        figures |= {f"{key}_us_median": float(med[k]), f"{key}_us_p99": float(np.percentile(t, 99))}
         print(f"{k:<13}{med[k]:>10.1f}{np.percentile(t, 99):>9.1f}{t.max():>9.1f}")
     print(
         f"torch eager / onnxruntime: {med['torch eager'] / med['onnxruntime']:.2f}x; "
         f"numpy / onnxruntime: {med['numpy'] / med['onnxruntime']:.2f}x"
     )
+    write_bench_json(args.json, "policy", figures, watch)
     return 0
 
 

@@ -15,6 +15,8 @@ import time
 
 import numpy as np
 
+from hotstick.tools.bench_common import MachineWatch, write_bench_json
+
 OBS, ACT = 84, 6
 
 
@@ -71,8 +73,11 @@ def _time(step, batch: int, n: int, rng) -> np.ndarray:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer steps (a smoke run)")
+    ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
     args = ap.parse_args(argv)
     n, blocks = (200, 2) if args.quick else (1000, 5)
+    rows = []
+    watch = MachineWatch()
     print(f"{'capacity':>9} {'batch':>5} | {'ours med':>9} {'p99':>8} | {'cpprb med':>9} {'p99':>8} | ratio cpprb/ours")
     for capacity in (200_000, 1_000_000):
         ours, theirs = _ours(capacity), _cpprb(capacity)
@@ -80,15 +85,28 @@ def main(argv: list[str] | None = None) -> int:
             rng = np.random.default_rng(1)
             a, b = [], []
             _time(ours, batch, 50, rng), _time(theirs, batch, 50, rng)
-            for _ in range(blocks):
-                a.append(_time(ours, batch, n, rng))
-                b.append(_time(theirs, batch, n, rng))
+            with watch:
+                for _ in range(blocks):
+                    a.append(_time(ours, batch, n, rng))
+                    b.append(_time(theirs, batch, n, rng))
             a, b = np.concatenate(a), np.concatenate(b)
+            rows.append(
+                {
+                    "capacity": capacity,
+                    "batch": batch,
+                    "ours_us_median": float(np.median(a)),
+                    "ours_us_p99": float(np.percentile(a, 99)),
+                    "cpprb_us_median": float(np.median(b)),
+                    "cpprb_us_p99": float(np.percentile(b, 99)),
+                }
+            )
             print(
                 f"{capacity:>9} {batch:>5} | {np.median(a):>9.1f} {np.percentile(a, 99):>8.1f} | "
                 f"{np.median(b):>9.1f} {np.percentile(b, 99):>8.1f} | {np.median(b) / np.median(a):.2f}"
             )
     print("times in microseconds per sample + priority update; ratio > 1 means ours is faster")
+    print(watch.line() + " (of the last timed case)")
+    write_bench_json(args.json, "replay", {"cases": rows}, watch)
     return 0
 
 

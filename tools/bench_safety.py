@@ -16,7 +16,7 @@ timed on the same cycles in one process:
 Reported: median, p99 and max in microseconds, OSQP iterations, how often the filter fell back, and
 the whole layer against the policy.
 
-    python tools/bench_safety.py [--episodes 6] [--seconds 2] [--rt-priority 50]
+    python tools/bench_safety.py [--episodes 6] [--seconds 2] [--rt-priority 50] [--json FILE]
 
 The replay runs SCHED_FIFO where permitted (`deploy.scheduling`), as the controller's loop does: on a
 shared machine the normal scheduler's preemptions otherwise dominate p99 and max.
@@ -31,6 +31,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from hotstick.tools.bench_common import MachineWatch, write_bench_json
 
 
 def _idle() -> None:
@@ -92,15 +94,18 @@ def main(argv: list[str] | None = None) -> int:
         help="SCHED_FIFO priority for the timed replay, as the controller runs (0: the normal scheduler, "
         "whose preemptions by other work on a shared machine then show in p99 and max)",
     )
+    ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
     args = ap.parse_args(argv)
 
     runs = _record(args.episodes, args.seconds)  # untimed: the normal scheduler
-    with realtime_priority(args.rt_priority) as scheduling:
-        _replay(runs, scheduling)
+    with MachineWatch() as watch, realtime_priority(args.rt_priority) as scheduling:
+        figures = _replay(runs, scheduling)
+    print(watch.line())
+    write_bench_json(args.json, "safety", figures, watch)
     return 0
 
 
-def _replay(runs, scheduling: str) -> None:
+def _replay(runs, scheduling: str) -> dict:
     import torch
 
     from hotstick.core.observation import LAYOUT
@@ -176,6 +181,18 @@ def _replay(runs, scheduling: str) -> None:
         f"whole layer / policy: median {np.median(us['l']) / np.median(pol_us):.1f}x, "
         f"p99 {np.percentile(us['l'], 99) / np.percentile(pol_us, 99):.1f}x"
     )
+    figures: dict = {"cycles": n_cycles, "scheduling": scheduling}
+    for key, t in (("constraints", us["c"]), ("qp", us["f"]), ("smoothing", us["s"]), ("monitor", us["m"])):
+        figures |= {f"{key}_us_median": float(np.median(t)), f"{key}_us_p99": float(np.percentile(t, 99))}
+    figures |= {
+        "layer_us_median": float(np.median(us["l"])),
+        "layer_us_p99": float(np.percentile(us["l"], 99)),
+        "layer_us_max": float(us["l"].max()),
+        "policy_us_median": float(np.median(pol_us)),
+        "osqp_iterations_p99": float(np.percentile(it, 99)),
+        "filter_fallback_rate": fallbacks / max(1, len(iters)),
+    }
+    return figures
 
 
 if __name__ == "__main__":

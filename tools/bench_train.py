@@ -8,7 +8,7 @@ alike; the composite is what one step costs, and its inverse the steps per secon
 on this core without evaluations, checkpoints and the loop's
 bookkeeping (n-step windows, hindsight relabelling, logs). The peer is the environment step alone.
 
-    python tools/bench_train.py [--family paper] [--steps 600] [--blocks 5]   (or: hotstick bench train)
+    python tools/bench_train.py [--family paper] [--steps 600] [--blocks 5] [--json FILE]   (or: hotstick bench train)
 """
 
 from __future__ import annotations
@@ -18,6 +18,8 @@ import sys
 import time
 
 import numpy as np
+
+from hotstick.tools.bench_common import MachineWatch, write_bench_json
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -36,6 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=600, help="control steps per block (and half as many updates)")
     ap.add_argument("--blocks", type=int, default=5)
     ap.add_argument("--fill", type=int, default=20_000, help="transitions in the buffer before timing")
+    ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
     args = ap.parse_args(argv)
     cfg = with_family_defaults(TrainConfig(family=args.family))
     torch.manual_seed(0)
@@ -97,10 +100,11 @@ def main(argv: list[str] | None = None) -> int:
         "learning update (sample, update, priorities)": lambda: updates(n_updates),
     }
     times: dict[str, list[np.ndarray]] = {k: [] for k in parts}
-    for block in range(args.blocks):
-        for name, run in parts.items():
-            times[name].append(run() * 1e3)
-        print(f"block {block + 1}/{args.blocks}", file=sys.stderr)
+    with MachineWatch() as watch:
+        for block in range(args.blocks):
+            for name, run in parts.items():
+                times[name].append(run() * 1e3)
+            print(f"block {block + 1}/{args.blocks}", file=sys.stderr)
     med = {k: float(np.median(np.concatenate(v))) for k, v in times.items()}
     names = list(parts)
     per_step = med[names[1]] + med[names[2]] + cfg.updates_per_step * med[names[3]]
@@ -108,6 +112,7 @@ def main(argv: list[str] | None = None) -> int:
         f"training step, {args.family} default config: batch {cfg.batch_size}, {cfg.updates_per_step} updates "
         f"per step, networks {LAYOUT.size} -> {' -> '.join(map(str, cfg.hidden))}, {cfg.torch_threads} torch thread"
     )
+    print(watch.line())
     print(f"{'part':<48}{'median ms':>10}{'p99 ms':>9}{'ms/step':>9}{'share':>7}")
     for name, weight in zip(names[1:], (1.0, 1.0, cfg.updates_per_step)):
         t = np.concatenate(times[name])
@@ -117,6 +122,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{names[0]:<48}{med[names[0]]:>10.3f}{np.percentile(t, 99):>9.3f}")
     print(f"one training step (sum of medians): {per_step:.2f} ms = {1e3 / per_step:.0f} steps/s on one core")
     print(f"training step / env step alone: {per_step / med[names[0]]:.1f}x")
+    keys = ("env_ms_median", "env_actor_ms_median", "replay_adds_ms_median", "update_ms_median")
+    figures = {"family": args.family, **dict(zip(keys, (med[k] for k in names), strict=True))}
+    figures |= {"step_ms": per_step, "steps_per_s": 1e3 / per_step}
+    write_bench_json(args.json, "train", figures, watch)
     return 0
 
 

@@ -573,25 +573,9 @@ class Demo:
         return 0 if report["invariants_ok"] else 1
 
 
-@dataclass
-class BenchEnv:
-    """Control steps per second of the task against a bare dm_control Environment."""
-
-    steps: int = 2000
-    """Control steps per measured block."""
-    repeats: int = 5
-    """Blocks per variant, interleaved."""
-    scenario: str = "liveline"
-
-    def run(self) -> int:
-        from hotstick.tools.bench_env import main as bench
-
-        return bench(self.steps, self.repeats, self.scenario)
-
-
 class _BenchScript:
     """A bench subcommand that runs `tools/<script>.py`'s `main`, its fields passed as the script's
-    own options (`--name value`, a true bool as `--name`)."""
+    own options (`--name value`, a true bool as `--name`, None left out)."""
 
     script: ClassVar[str]
 
@@ -601,8 +585,24 @@ class _BenchScript:
         argv: list[str] = []
         for f in dataclasses.fields(self):
             value, flag = getattr(self, f.name), "--" + f.name.replace("_", "-")
+            if value is None:
+                continue
             argv += ([flag] if value else []) if isinstance(value, bool) else [flag, str(value)]
         return importlib.import_module(f"hotstick.tools.{self.script}").main(argv)
+
+
+@dataclass
+class BenchEnv(_BenchScript):
+    """Control steps per second of the task against a bare dm_control Environment (tools/bench_env.py)."""
+
+    script: ClassVar[str] = "bench_env"
+    steps: int = 2000
+    """Control steps per measured block."""
+    repeats: int = 5
+    """Blocks per variant, interleaved."""
+    scenario: str = "liveline"
+    json: Path | None = None
+    """Also write the figures (task_us_median, bare_us_median, ...) to this JSON file."""
 
 
 @dataclass
@@ -612,6 +612,8 @@ class BenchReplay(_BenchScript):
     script: ClassVar[str] = "bench_replay"
     quick: bool = False
     """Fewer steps (a smoke run)."""
+    json: Path | None = None
+    """Also write the figures to this JSON file."""
 
 
 @dataclass
@@ -623,6 +625,8 @@ class BenchPolicy(_BenchScript):
     """Calls per block and variant."""
     blocks: int = 5
     """Blocks per variant, interleaved."""
+    json: Path | None = None
+    """Also write the figures to this JSON file."""
 
 
 @dataclass
@@ -634,19 +638,23 @@ class BenchSafety(_BenchScript):
     """Liveline episodes recorded."""
     seconds: float = 2.0
     """Simulated time recorded per episode."""
+    json: Path | None = None
+    """Also write the figures (layer_us_p99, qp_us_p99, ...) to this JSON file."""
 
 
 @dataclass
 class BenchUpdate(_BenchScript):
-    """One PER-DDPG learning update at 1 torch thread against N (tools/bench_update.py)."""
+    """One learning update against SB3's TD3 at the same sizes, and its fp32 floor (tools/bench_update.py)."""
 
     script: ClassVar[str] = "bench_update"
-    threads: int = 2
-    """The thread count compared with 1."""
+    threads: int = 1
+    """Torch intra-op threads, for both."""
     updates: int = 300
     """Updates per block."""
     blocks: int = 5
-    """Blocks per thread count, interleaved."""
+    """Blocks per variant, interleaved."""
+    json: Path | None = None
+    """Also write the figures (ours_ms_median, sb3_td3_ms_median, ...) to this JSON file."""
 
 
 @dataclass
@@ -662,6 +670,47 @@ class BenchTrain(_BenchScript):
     """Blocks per part, interleaved."""
     fill: int = 20_000
     """Transitions in the buffer before timing."""
+    json: Path | None = None
+    """Also write the figures to this JSON file."""
+
+
+@dataclass
+class BenchAll:
+    """Every bench at its defaults, one after another, each writing DIR/<bench>.json."""
+
+    json: Path = Path("bench")
+    """The folder the benches' JSON files go to."""
+    quick: bool = False
+    """Each bench at a few iterations (a smoke run of the suite; its figures mean little)."""
+
+    def run(self) -> int:
+        quick: dict[str, dict] = {
+            "env": {"steps": 50, "repeats": 1},
+            "replay": {"quick": True},
+            "policy": {"calls": 50, "blocks": 1},
+            "safety": {"episodes": 1, "seconds": 0.2},
+            "update": {"updates": 3, "blocks": 1},
+            "train": {"steps": 20, "blocks": 1, "fill": 300},
+        }
+        benches = {
+            "env": BenchEnv,
+            "replay": BenchReplay,
+            "policy": BenchPolicy,
+            "safety": BenchSafety,
+            "update": BenchUpdate,
+            "train": BenchTrain,
+        }
+        self.json.mkdir(parents=True, exist_ok=True)
+        failed = []
+        for i, (name, bench) in enumerate(benches.items(), 1):
+            print(f"\n== bench {name} ({i}/{len(benches)}) ==", flush=True)
+            options = quick[name] if self.quick else {}
+            if bench(json=self.json / f"{name}.json", **options).run() != 0:
+                failed.append(name)
+        if failed:
+            return _err(f"bench all: {', '.join(failed)} failed")
+        print(f"\nwrote {len(benches)} JSON files to {self.json}")
+        return 0
 
 
 @dataclass
@@ -675,6 +724,7 @@ class Bench:
         | Annotated[BenchSafety, tyro.conf.subcommand("safety")]
         | Annotated[BenchUpdate, tyro.conf.subcommand("update")]
         | Annotated[BenchTrain, tyro.conf.subcommand("train")]
+        | Annotated[BenchAll, tyro.conf.subcommand("all")]
     )
 
     def run(self) -> int:

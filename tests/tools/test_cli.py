@@ -112,13 +112,28 @@ def test_eval_of_one_episode_runs_only_that_target_and_refuses_a_missing_one(tmp
     assert "episode = 99" in capsys.readouterr().err
 
 
-def test_bench_subcommands_reach_their_scripts(capsys):
-    # Tiny runs through the one command: each prints its table and its ratio against the peer it
-    # times in the same process (the figures themselves are not asserted: shared machines are noisy).
-    assert main(["bench", "update", "--updates", "2", "--blocks", "1"]) == 0
-    assert "1 thread / 2 threads:" in capsys.readouterr().out
-    assert main(["bench", "policy", "--calls", "20", "--blocks", "1"]) == 0
-    assert "torch eager / onnxruntime:" in capsys.readouterr().out
+def test_bench_all_runs_every_bench_and_writes_the_named_keys(tmp_path, capsys):
+    # The suite at a few iterations through the one command: each bench writes its JSON with the keys
+    # its figures are quoted by and the machine's load (the figures themselves are not asserted
+    # against each other: shared machines are noisy).
+    assert main(["bench", "all", "--quick", "--json", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "torch eager / onnxruntime:" in out and "ours / SB3 (median):" in out
+    keys = {
+        "env": ("task_us_median", "bare_us_median"),
+        "safety": ("layer_us_p99", "qp_us_p99"),
+        "update": ("ours_ms_median", "sb3_td3_ms_median"),
+        "policy": ("onnx_us_median", "torch_us_median"),
+        "train": ("step_ms", "update_ms_median"),
+        "replay": ("cases",),
+    }
+    for bench, names in keys.items():
+        doc = json.loads((tmp_path / f"{bench}.json").read_text())
+        assert doc["bench"] == bench
+        for name in names:
+            assert doc[name], (bench, name)
+        m = doc["machine"]
+        assert isinstance(m["idle"], bool) and len(m["load_average_start"]) == len(m["load_average_end"]) == 3
 
 
 def test_generate_and_eval_take_a_start_kind(tmp_path, capsys):
