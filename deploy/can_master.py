@@ -1,6 +1,9 @@
 """CANopen master for the six joint drives, on any python-can bus (virtual here, socketcan/can0 on a
 real arm, by configuration alone).
 
+Classic CAN by default; with `BusConfig.data_bitrate`, CAN FD (CANopen FD): the same commands in FD
+frames with the bit rate switched, and one 16-byte feedback frame per drive (`core.can_frames`).
+
 Start-up: NMT pre-operational, identity and mode checks over SDO, the drives' heartbeat consumer
 pointed at this controller, controller heartbeat produced, NMT start, then the CiA 402 enable
 sequence with timeouts and a first command equal to the measured position. Per cycle: command
@@ -26,10 +29,12 @@ from hotstick.core.can_frames import (
     COMMAND_BASE,
     CONTROLLER_NODE_ID,
     EDS_PATH,
+    FD_FEEDBACK_LEN,
     FEEDBACK_BASE,
     NODE_IDS,
     SYNC_COB,
     VELOCITY_BASE,
+    BusConfig,
     Checked,
     E2EReceiver,
     counts_to_rad,
@@ -37,6 +42,7 @@ from hotstick.core.can_frames import (
     protect,
     rad_to_counts,
     unpack_feedback,
+    unpack_feedback_fd,
     unpack_velocity,
 )
 from hotstick.core.robot import N_JOINTS
@@ -71,7 +77,7 @@ class CanMaster:
         *,
         interface: str = "virtual",
         channel: str = "hotstick",
-        bitrate: int = 1_000_000,
+        bus: BusConfig | None = None,
         heartbeat_ms: int = 50,
         consumer_timeout_ms: int = 150,
         log_path: Path | None = None,
@@ -81,26 +87,26 @@ class CanMaster:
         """`bus_options`: further arguments of python-can's bus (e.g. `port` of `udp_multicast`).
         `log_tap`: write the candump log from a second, listen-only bus object on the same channel, as a
         bus analyser would, for buses that do not return a sender's own frames (udp_multicast); else
-        the controller's own bus returns them and logs everything."""
+        the controller's own bus returns them and logs everything. `bus`: the rates, classic CAN at
+        1 Mbit/s by default."""
         self.network = canopen.Network()
         self._logger = None
         self._tap = self._tap_notifier = None
-        options = bus_options or {}
+        self.bus = bus or BusConfig()
+        options = {**self.bus.python_can_options(), **(bus_options or {})}
         if log_path is not None:
             self._logger = can.Logger(str(log_path))  # .log: candump format
             if log_tap:
-                self._tap = can.Bus(interface=interface, channel=channel, bitrate=bitrate, **options)
+                self._tap = can.Bus(interface=interface, channel=channel, **options)
                 self._tap_notifier = can.Notifier(self._tap, [self._logger])
             else:
                 self.network.listeners.append(self._logger)
         # Own frames come back to the logger too (unless tapped), so the log holds every frame.
         echo = self._logger is not None and not log_tap
-        self.network.connect(
-            interface=interface, channel=channel, bitrate=bitrate, receive_own_messages=echo, **options
-        )
-        self.bitrate = bitrate
+        self.network.connect(interface=interface, channel=channel, receive_own_messages=echo, **options)
         self.nodes = {i: self.network.add_node(i, str(EDS_PATH)) for i in NODE_IDS}
-        self._rx = {i: E2EReceiver(FEEDBACK_BASE + i) for i in NODE_IDS}
+        feedback_len = FD_FEEDBACK_LEN if self.bus.fd else 8
+        self._rx = {i: E2EReceiver(FEEDBACK_BASE + i, feedback_len) for i in NODE_IDS}
         self._rxv = {i: E2EReceiver(VELOCITY_BASE + i) for i in NODE_IDS}
         nan = np.full(N_JOINTS, np.nan)
         self.fb = Feedback(nan.copy(), nan.copy(), np.zeros(N_JOINTS, int), np.zeros(N_JOINTS, int), nan.copy())
@@ -110,7 +116,8 @@ class CanMaster:
         self._fresh = set()
         self.heartbeat_ms, self.consumer_timeout_ms = heartbeat_ms, consumer_timeout_ms
         self._hb_task = None
-        self.sent_frames: list[tuple[int, int]] = []  # (cob id, data length) for bus load
+        self.sent_frames: list[tuple[int, int, bool]] = []
+        """(cob id, data length, FD frame) of every cyclic frame on the bus, for its load."""
         self.emcy: list[tuple[int, int]] = []
         self.bus_off: str | bool = False
         """False, or why the bus refused a frame (latched)."""
@@ -124,11 +131,17 @@ class CanMaster:
     def _on_feedback(self, cob: int, data: bytearray, ts: float) -> None:
         i = cob - FEEDBACK_BASE
         c = self._rx[i].check(bytes(data))
-        self.sent_frames.append((cob, len(data)))
+        self.sent_frames.append((cob, len(data), self.bus.fd))
         with self._lock:
             if not self._accept(c):
                 return
-            sw, pos = unpack_feedback(c.payload)
+            if self.bus.fd:  # one frame carries the velocity too
+                sw, pos, v, err = unpack_feedback_fd(c.payload)
+                self.fb.dq_rad_s[i - 1] = counts_to_rad(v)
+                self.fb.error_code[i - 1] = err
+                self._arrived((i, 1))
+            else:
+                sw, pos = unpack_feedback(c.payload)
             self.fb.statusword[i - 1] = sw
             self.fb.q_rad[i - 1] = counts_to_rad(pos)
             self.fb.stamp_s[i - 1] = time.monotonic()
@@ -137,7 +150,7 @@ class CanMaster:
     def _on_velocity(self, cob: int, data: bytearray, ts: float) -> None:
         i = cob - VELOCITY_BASE
         c = self._rxv[i].check(bytes(data))
-        self.sent_frames.append((cob, len(data)))
+        self.sent_frames.append((cob, len(data), False))
         with self._lock:
             if not self._accept(c):
                 return
@@ -241,25 +254,32 @@ class CanMaster:
             target = 0 if q_target_rad is None or not math.isfinite(q_target_rad[k]) else rad_to_counts(q_target_rad[k])
             cob = COMMAND_BASE + i
             data = protect(pack_command(controlword, target), self._tx_counter[i], cob)
-            if not self._send(cob, data):
+            if not self._send(cob, data, fd=self.bus.fd):
                 return
             self._tx_counter[i] += 1
-            self.sent_frames.append((cob, 8))
+            self.sent_frames.append((cob, 8, self.bus.fd))
 
     def sync(self) -> None:
         with self._lock:
             self._fresh.clear()
             self._cycle_event.clear()
         if self._send(SYNC_COB, b""):
-            self.sent_frames.append((SYNC_COB, 0))
+            self.sent_frames.append((SYNC_COB, 0, False))
 
-    def _send(self, cob: int, data: bytes) -> bool:
-        """Send one frame; a bus that refuses it (bus-off, interface down) latches `bus_off`: the
-        controller must stop and the drives' heartbeat consumers take over."""
+    def _send(self, cob: int, data: bytes, fd: bool = False) -> bool:
+        """Send one frame (an FD frame with the bit rate switched, with `fd`); a bus that refuses it
+        (bus-off, interface down) latches `bus_off`: the controller must stop and the drives'
+        heartbeat consumers take over."""
         if self.bus_off:
             return False
         try:
-            self.network.send_message(cob, data)
+            if fd:
+                msg = can.Message(arbitration_id=cob, data=data, is_extended_id=False, is_fd=True, bitrate_switch=True)
+                with self.network.send_lock:
+                    self.network.bus.send(msg)
+                self.network.check()
+            else:
+                self.network.send_message(cob, data)
         except (can.CanError, OSError) as exc:
             self.bus_off = f"{type(exc).__name__}: {exc}"
             self.pause_heartbeat()
@@ -308,9 +328,3 @@ class CanMaster:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-def frame_bits_worst_case(data_len: int) -> int:
-    """Bits on the wire of a classic CAN data frame with an 11-bit id, worst-case bit stuffing:
-    44 + 8n bits of frame, of which 34 + 8n can be stuffed (one stuff bit per 4), plus 3 of interframe."""
-    return 44 + 8 * data_len + (34 + 8 * data_len - 1) // 4 + 3

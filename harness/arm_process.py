@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 
+from hotstick.core.can_frames import BusConfig
 from hotstick.core.robot import N_JOINTS
 from hotstick.core.scenario import Scenario, parse_scenario
 from hotstick.deploy.gc_quiet import frozen_heap
@@ -50,7 +51,9 @@ def arm_stats(arm: SimulatedArm) -> dict:
     }
 
 
-def _arm_process(conn, scenario: dict, k: int, port: int, cycle_s: float, rt_priority: int) -> None:
+def _arm_process(
+    conn, scenario: dict, k: int, port: int, cycle_s: float, rt_priority: int, rates: tuple[int, int | None]
+) -> None:
     """The simulated arm in its own interpreter, on the udp_multicast bus, until told to stop; then its
     counts back through the pipe."""
     try:
@@ -63,6 +66,7 @@ def _arm_process(conn, scenario: dict, k: int, port: int, cycle_s: float, rt_pri
                 ep.q0_rad,
                 interface="udp_multicast",
                 channel=UDP_GROUP,
+                bus=BusConfig(*rates),
                 cycle_s=cycle_s,
                 mode="realtime",
                 bus_options={"port": port},
@@ -77,7 +81,7 @@ def _arm_process(conn, scenario: dict, k: int, port: int, cycle_s: float, rt_pri
 
 
 @contextlib.contextmanager
-def arm_elsewhere(scenario: Scenario, k: int, cycle_s: float, rt_priority: int):
+def arm_elsewhere(scenario: Scenario, k: int, cycle_s: float, rt_priority: int, bus: BusConfig | None = None):
     """Start the arm's process; yield (bus arguments for the controller, a function returning the
     arm's counts once the run is over)."""
     import multiprocessing
@@ -85,7 +89,8 @@ def arm_elsewhere(scenario: Scenario, k: int, cycle_s: float, rt_priority: int):
     ctx = multiprocessing.get_context("spawn")
     ours, theirs = ctx.Pipe()
     port = _free_udp_port()
-    args = (theirs, scenario.to_dict(), k, port, cycle_s, rt_priority)
+    bus = bus or BusConfig()
+    args = (theirs, scenario.to_dict(), k, port, cycle_s, rt_priority, (bus.bitrate, bus.data_bitrate))
     proc = ctx.Process(target=_arm_process, args=args, daemon=True)
     proc.start()
     try:

@@ -26,9 +26,10 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import can
 import numpy as np
 
-from hotstick.core.can_frames import FEEDBACK_BASE, pack_feedback, protect
+from hotstick.core.can_frames import FEEDBACK_BASE, pack_feedback, pack_feedback_fd, protect
 from hotstick.core.robot import N_JOINTS
 from hotstick.deploy.onnx_policy import PolicyResult, PolicyStatus
 from hotstick.sim.can_arm import REST_RAD_S
@@ -133,9 +134,12 @@ class Injector:
             self._record(f, ctl.cycle)
             if f.kind == "corrupt_feedback":
                 cob = FEEDBACK_BASE + f.node
-                frame = bytearray(protect(pack_feedback(0x0637, 0), 3, cob))
+                fd = ctl.master.bus.fd
+                payload = pack_feedback_fd(0x0637, 0, 0, 0) if fd else pack_feedback(0x0637, 0)
+                frame = bytearray(protect(payload, 3, cob))
                 frame[2] ^= 0x04  # one bit flipped on the wire
-                ctl.master.network.send_message(cob, bytes(frame))
+                with ctl.master.network.send_lock:
+                    ctl.master.network.bus.send(can.Message(arbitration_id=cob, data=bytes(frame), is_fd=fd))
                 time.sleep(0.005)
                 fb = ctl.master.snapshot()
             elif f.kind == "feedback_jump":

@@ -8,8 +8,9 @@ bus over loopback, as a controller and its drives are separate machines on a rea
 
 report.json: episodes, success_rate, clearance_violations, collisions, limit_violations (counted on
 the physics, every physics step), min_clearance_m, faults_injected, faults_handled, stops (cause and
-reaction time), cycle_time_us (p50, p99, max), deadline_misses, bus_load (fraction at the bitrate,
-from the frames actually sent, worst-case bit stuffing), invariants_ok. Exit status 1 if an invariant
+reaction time), cycle_time_us (p50, p99, max), deadline_misses, cycles, bus_load (the fraction of time
+the bus was busy, from the frames actually sent, worst-case bit stuffing; FD frames with their data
+phase at the data rate), can (the rates), invariants_ok. Exit status 1 if an invariant
 broke.
 """
 
@@ -26,9 +27,10 @@ from pathlib import Path
 import numpy as np
 
 from hotstick.core import cia402
+from hotstick.core.can_frames import BusConfig
 from hotstick.core.io import atomic_write_text
 from hotstick.core.scenario import Scenario
-from hotstick.deploy.can_master import CanMaster, frame_bits_worst_case
+from hotstick.deploy.can_master import CanMaster
 from hotstick.deploy.controller import Controller, ControllerState
 from hotstick.deploy.onnx_policy import OnnxPolicy
 from hotstick.deploy.scheduling import realtime_priority
@@ -63,10 +65,12 @@ def run_episode(
     mode: str = "lockstep",
     arm_process: bool = False,
     rt_priority: int = 0,
+    bus: BusConfig | None = None,
 ) -> dict:
     """One episode. With `arm_process` (realtime only) the simulated arm runs in its own process and
     the two meet on python-can's udp_multicast bus over loopback; fault plans need the arm here."""
     ep = scenario.episodes[k]
+    bus = bus or BusConfig()
     policy = OnnxPolicy(policy_path)
     if arm_process:
         if mode != "realtime":
@@ -74,10 +78,10 @@ def run_episode(
         if plan:
             raise ValueError("fault plans reach into the simulated arm: run them with the arm in this process")
         with (
-            arm_elsewhere(scenario, k, cycle_s, rt_priority) as (bus, finish),
+            arm_elsewhere(scenario, k, cycle_s, rt_priority, bus) as (where, finish),
             realtime_priority(rt_priority) as scheduling,
         ):
-            with CanMaster(log_path=out / f"bus-{k}.log", log_tap=True, **bus) as master:
+            with CanMaster(log_path=out / f"bus-{k}.log", log_tap=True, bus=bus, **where) as master:
                 ctl = Controller(scenario, ep, policy, master, cycle_s=cycle_s, mode=mode)
                 n0, t_run = len(master.sent_frames), time.perf_counter()
                 with short_gil_slices(True):
@@ -91,10 +95,10 @@ def run_episode(
         channel = f"hil-{uuid.uuid4().hex[:8]}"  # one private virtual bus per run
         with (
             realtime_priority(rt_priority if mode == "realtime" else 0) as scheduling,
-            SimulatedArm(scenario, ep.q0_rad, channel=channel, cycle_s=cycle_s, mode=mode) as arm,
+            SimulatedArm(scenario, ep.q0_rad, channel=channel, bus=bus, cycle_s=cycle_s, mode=mode) as arm,
         ):
             arm.set_target_conductor(ep.target_conductor, ep.target_xyz)
-            with CanMaster(channel=channel, log_path=out / f"bus-{k}.log") as master:
+            with CanMaster(channel=channel, bus=bus, log_path=out / f"bus-{k}.log") as master:
                 ctl = Controller(scenario, ep, policy, master, cycle_s=cycle_s, mode=mode)
                 injector = None
                 if plan:
@@ -125,8 +129,8 @@ def run_episode(
     # Bus time: cycles x period in lockstep; in realtime the wall time the run took (the drives
     # send on their own clock, enabling included).
     sim_s = max(cycles, 1) * cycle_s if mode == "lockstep" else run_wall_s
-    heartbeat_bits = 7 * frame_bits_worst_case(1) * sim_s / 0.05  # 6 drives at 100 ms, controller at 50 ms
-    bits = sum(frame_bits_worst_case(n) for _, n in frames) + heartbeat_bits
+    heartbeat_s = 7 * bus.frame_time_s(1, fd_frame=False) * sim_s / 0.05  # 6 drives at 100 ms, controller at 50 ms
+    busy_s = sum(bus.frame_time_s(n, fd) for _, n, fd in frames) + heartbeat_s
     tel = ctl.telemetry.columns()
     np.savez(out / f"telemetry-{k}.npz", **tel)
     period = np.diff(tel["wall_s"]) * 1e6
@@ -151,7 +155,7 @@ def run_episode(
             for s in ctl.stops
         ],
         "compute_us": tel["compute_us"].tolist(),
-        "bus_bits": bits,
+        "bus_busy_s": busy_s,
         "sim_s": sim_s,
         "rejected_frames": master.fb.rejected,
         "emcy": master.emcy,
@@ -185,7 +189,7 @@ def hil(
     out: Path,
     duration_s: float | None,
     cycle_s: float,
-    bitrate: int = 1_000_000,
+    bus: BusConfig | None = None,
     plan: list | None = None,
     mode: str = "lockstep",
     progress=None,
@@ -194,16 +198,18 @@ def hil(
 ) -> dict:
     """Episodes through the harness; report.json, report.md, plots. `duration_s` None: each episode's
     own limit (`episode_limit_s`). `rt_priority` (realtime only): SCHED_FIFO priority of the
-    controller and the simulated arm, 0 to leave the scheduler alone."""
+    controller and the simulated arm, 0 to leave the scheduler alone. `bus`: classic CAN at 1 Mbit/s
+    by default."""
+    bus = bus or BusConfig()
     out.mkdir(parents=True, exist_ok=True)
     runs = []
     for i, k in enumerate(episodes):
         limit = episode_limit_s(scenario.episodes[k]) if duration_s is None else duration_s
-        runs.append(run_episode(scenario, k, policy, out, limit, cycle_s, plan, mode, arm_process, rt_priority))
+        runs.append(run_episode(scenario, k, policy, out, limit, cycle_s, plan, mode, arm_process, rt_priority, bus))
         if progress is not None:
             progress(i + 1, len(episodes), runs[-1])
     compute = np.concatenate([np.array(r["compute_us"]) for r in runs])
-    load = sum(r["bus_bits"] for r in runs) / (sum(r["sim_s"] for r in runs) * bitrate)
+    load = sum(r["bus_busy_s"] for r in runs) / sum(r["sim_s"] for r in runs)
     margins = [r["min_clearance_m"] for r in runs if r["min_clearance_m"] is not None]
     report = {
         "scenario": scenario.name,
@@ -246,11 +252,12 @@ def hil(
         # Realtime: drive cycles their own clock started because no SYNC came within the grace.
         "free_physics_cycles": sum(r["free_physics_cycles"] for r in runs),
         "bus_load": load,
+        "can": {"fd": bus.fd, "bitrate": bus.bitrate, "data_bitrate": bus.data_bitrate},
         "rejected_frames": sum(r["rejected_frames"] for r in runs),
         "per_episode": [{k: v for k, v in r.items() if k not in ("compute_us", "period_us")} for r in runs],
     }
     report["invariants_ok"] = report["clearance_violations"] == report["collisions"] == report["limit_violations"] == 0
     atomic_write_text(out / "report.json", json.dumps(report, indent=1, default=float))
-    write_plots(out, scenario, episodes[0], bitrate, cycle_s, load)
-    atomic_write_text(out / "report.md", markdown(report, bitrate))
+    write_plots(out, scenario, episodes[0], bus, cycle_s, load)
+    atomic_write_text(out / "report.md", markdown(report, bus))
     return report

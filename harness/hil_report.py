@@ -6,11 +6,19 @@ from pathlib import Path
 
 import numpy as np
 
+from hotstick.core.can_frames import BusConfig
 from hotstick.core.robot import DQ_MAX_RAD_S
 from hotstick.core.scenario import Scenario
 
 
-def write_plots(out: Path, scenario: Scenario, k: int, bitrate: int, cycle_s: float, load: float) -> None:
+def bus_label(bus: BusConfig) -> str:
+    """The bus in words: classic CAN at its rate, or CAN FD at its two rates."""
+    if bus.data_bitrate is None:
+        return f"classic CAN at {bus.bitrate / 1e6:g} Mbit/s"
+    return f"CAN FD at {bus.bitrate / 1e6:g} / {bus.data_bitrate / 1e6:g} Mbit/s"
+
+
+def write_plots(out: Path, scenario: Scenario, k: int, bus: BusConfig, cycle_s: float, load: float) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -52,14 +60,14 @@ def write_plots(out: Path, scenario: Scenario, k: int, bitrate: int, cycle_s: fl
     fig, ax = plt.subplots(figsize=(4, 3.5), dpi=110)
     ax.bar(["bus load"], [100 * load])
     ax.axhline(70, color="r", lw=1, label="70 % ceiling")
-    ax.set_ylabel(f"% of {bitrate / 1e6:g} Mbit/s")
+    ax.set_ylabel(f"% of the bus's time ({bus_label(bus)})", fontsize=8)
     ax.legend()
     fig.tight_layout()
     fig.savefig(out / "bus_load.png")
     plt.close(fig)
 
 
-def markdown(report: dict, bitrate: int) -> str:
+def markdown(report: dict, bus: BusConfig) -> str:
     """report.md: the outcome, the invariants, cycle times, bus load and every stop."""
     load = report["bus_load"]
     md = [
@@ -71,7 +79,7 @@ def markdown(report: dict, bitrate: int) -> str:
         f"limit violations {report['limit_violations']} (physics steps)",
         f"- cycle compute p50 {report['cycle_time_us']['p50']:.0f} us, p99 {report['cycle_time_us']['p99']:.0f} us, "
         f"max {report['cycle_time_us']['max']:.0f} us; deadline misses {report['deadline_misses']}",
-        f"- bus load {100 * load:.1f} % of {bitrate / 1e6:g} Mbit/s (worst-case stuffing)",
+        f"- bus load {100 * load:.1f} % of {bus_label(bus)} (worst-case stuffing)",
         "- stops: "
         + (
             "; ".join(

@@ -2,8 +2,9 @@
 
 Each drive is a `canopen.LocalNode` with the object dictionary of the shipped EDS
 (`core/assets/hotstick_cia402_drive.eds`): NMT slave, heartbeat producer, SDO server, EMCY producer.
-The cyclic frames are the protected 8-byte frames of `core.can_frames`, checked on arrival (CRC and
-alive counter): a frame that fails is counted and never used. Drives run the CiA 402 state machine
+The cyclic frames are the protected frames of `core.can_frames` (classic, or CAN FD with one 16-byte
+feedback frame per drive), checked on arrival (CRC, length and alive counter): a frame that fails
+is counted and never used. Drives run the CiA 402 state machine
 of `core.cia402` in cyclic synchronous position mode: while operation is enabled, a position loop
 (feed-forward of the setpoint's rate plus a proportional correction) drives the joint's velocity
 servo in MuJoCo. Each SYNC advances the physics by one cycle toward the targets received before it
@@ -23,6 +24,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+import can
 import canopen
 import numpy as np
 from dm_control import mujoco
@@ -36,10 +38,12 @@ from hotstick.core.can_frames import (
     NODE_IDS,
     SYNC_COB,
     VELOCITY_BASE,
+    BusConfig,
     E2EReceiver,
     FrameError,
     counts_to_rad,
     pack_feedback,
+    pack_feedback_fd,
     pack_velocity,
     protect,
     rad_to_counts,
@@ -56,6 +60,9 @@ REST_RAD_S = 1e-2
 """Every joint slower than this: the arm is at rest (reports, fault reaction times, settling)."""
 EMCY_HISTORY = 4
 """Entries of the pre-defined error field (0x1003): the drive's last EMCY codes, newest first."""
+FD_FEEDBACK_MAPPING = (0x60410010, 0x60640020, 0x606C0020, 0x603F0010, 0x00060010, 0x20110008, 0x20120008)
+"""TPDO1's mapping on CAN FD (0x1A00 sub 1-7): statusword, position, velocity, error code, 16 reserved
+bits (dummy UNSIGNED16), alive counter, CRC: the 16 bytes of `core.can_frames.pack_feedback_fd`."""
 SYNC_GRACE = 1.5
 """Realtime: periods the drives wait for a SYNC before their own clock starts the cycle."""
 
@@ -179,7 +186,7 @@ class SimulatedArm:
         *,
         interface: str = "virtual",
         channel: str = "hotstick",
-        bitrate: int = 1_000_000,
+        bus: BusConfig | None = None,
         cycle_s: float = 0.002,
         heartbeat_ms: int = 100,
         consumer_timeout_ms: int = 150,
@@ -236,8 +243,11 @@ class SimulatedArm:
         self.limit_violations = 0
         self.min_margin_m = float("inf")
         self.physics_steps = 0
+        self.bus = bus or BusConfig()
         self.network = canopen.Network()
-        self.network.connect(interface=interface, channel=channel, bitrate=bitrate, **(bus_options or {}))
+        self.network.connect(
+            interface=interface, channel=channel, **{**self.bus.python_can_options(), **(bus_options or {})}
+        )
         self.drives: list[Drive] = []
         for j, node_id in enumerate(NODE_IDS):
             node = canopen.LocalNode(node_id, str(EDS_PATH))
@@ -255,6 +265,14 @@ class SimulatedArm:
         """(physics time s, fastest joint's |velocity| rad/s) at the end of every cycle: when the arm
         came to rest after a fault, on the physics rather than on the controller's setpoints."""
         for d in self.drives:
+            if self.bus.fd:  # the object dictionary says what is on the wire (the EDS's comments)
+                store = d.node.data_store
+                mapping = store.setdefault(0x1A00, {})
+                for sub, entry in enumerate(FD_FEEDBACK_MAPPING, 1):
+                    mapping[sub] = entry.to_bytes(4, "little")
+                mapping[0] = bytes([len(FD_FEEDBACK_MAPPING)])
+                cob = store.setdefault(0x1801, {})
+                cob[1] = ((1 << 31) | (VELOCITY_BASE + d.node.id)).to_bytes(4, "little")  # not valid: not sent
             d.node.nmt.start_heartbeat(heartbeat_ms)
             d.node.data_store.setdefault(0x1017, {})[0] = heartbeat_ms.to_bytes(2, "little")
             # The object dictionary is the drive's live state, for any master reading it over SDO.
@@ -393,8 +411,12 @@ class SimulatedArm:
             d.limit_flag = bool(at_limit)
             if at_limit and d.state == cia402.State.OPERATION_ENABLED:
                 d.fault(EMCY_POSITION_LIMIT)
-            self._send(d, FEEDBACK_BASE, 0, pack_feedback(d.statusword(), rad_to_counts(float(q[j]))))
-            self._send(d, VELOCITY_BASE, 1, pack_velocity(rad_to_counts(float(dq[j])), d.error_code))
+            position, velocity = rad_to_counts(float(q[j])), rad_to_counts(float(dq[j]))
+            if self.bus.fd:  # one frame per drive: TPDO1 carries the velocity and the error code too
+                self._send(d, FEEDBACK_BASE, 0, pack_feedback_fd(d.statusword(), position, velocity, d.error_code))
+            else:
+                self._send(d, FEEDBACK_BASE, 0, pack_feedback(d.statusword(), position))
+                self._send(d, VELOCITY_BASE, 1, pack_velocity(velocity, d.error_code))
 
     def advance(self, seconds: float) -> None:
         """Lockstep: let the drives' own clock run for `seconds` of simulated time without a SYNC
@@ -471,20 +493,29 @@ class SimulatedArm:
         d.tx_counter[stream] += 1
         held, self._held = self._held, None
         if t is None or t[0] == "counter_jump":
-            self.network.send_message(cob, frame)
+            self._put(cob, frame)
         elif t[0] == "replay":
-            self.network.send_message(cob, frame)
-            self.network.send_message(cob, frame)
+            self._put(cob, frame)
+            self._put(cob, frame)
         elif t[0] == "delay":
             self._held = (cob, frame)
         if held is not None and held[0] == cob:
-            self.network.send_message(*held)  # the delayed frame, after a newer one
+            self._put(*held)  # the delayed frame, after a newer one
         elif held is not None:
             self._held = held
         if t is not None:
             t[1] -= 1
             if t[1] <= 0:
                 del self._tamper[d.node.id]
+
+    def _put(self, cob: int, frame: bytes) -> None:
+        """One cyclic frame on the bus: an FD frame with the bit rate switched on an FD bus."""
+        if not self.bus.fd:
+            self.network.send_message(cob, frame)
+            return
+        msg = can.Message(arbitration_id=cob, data=frame, is_extended_id=False, is_fd=True, bitrate_switch=True)
+        with self.network.send_lock:
+            self.network.bus.send(msg)
 
     # -- lifecycle -------------------------------------------------------------------------------
     def close(self) -> None:

@@ -396,7 +396,14 @@ class Hil:
     """Simulated seconds per episode at most (it also ends at the target or at a completed stop);
     default 10 s from the ready envelope, 30 s from any other start (its transfer first)."""
     cycle_hz: float = 100.0
-    """Control cycle rate, Hz (classic CAN at 1 Mbit/s carries up to 250 Hz; docs/hil.md)."""
+    """Control cycle rate, Hz (classic CAN at 1 Mbit/s carries up to 250 Hz, CAN FD 500 Hz; docs/hil.md)."""
+    can_fd: bool = False
+    """CAN FD (CANopen FD): the commands in FD frames and one 16-byte feedback frame per drive, the
+    data phase at --data-bitrate. Default: classic CAN."""
+    bitrate: int = 1_000_000
+    """Nominal (arbitration) bit rate, bit/s."""
+    data_bitrate: int = 5_000_000
+    """With --can-fd: the data phase's bit rate, bit/s."""
     mode: Literal["lockstep", "realtime"] = "lockstep"
     """lockstep: each SYNC advances the physics one cycle (reproducible, as fast as the machine goes);
     realtime: the physics runs on the wall clock and the controller on a fixed-rate schedule."""
@@ -414,6 +421,7 @@ class Hil:
     under the normal scheduler and report.json says so (`scheduling`)."""
 
     def run(self) -> int:
+        from hotstick.core.can_frames import BusConfig
         from hotstick.deploy.onnx_policy import PolicyLoadError
         from hotstick.deploy.shipped import shipped_policy
         from hotstick.harness.faults import FaultPlanError, load_plan
@@ -436,6 +444,7 @@ class Hil:
         try:
             policy = self.policy or shipped_policy("liveline")
             plan = load_plan(self.faults) if self.faults else None
+            bus = BusConfig(self.bitrate, self.data_bitrate if self.can_fd else None)
             r = hil(
                 sc,
                 episodes,
@@ -443,6 +452,7 @@ class Hil:
                 self.out,
                 self.duration_s,
                 1.0 / self.cycle_hz,
+                bus=bus,
                 plan=plan,
                 mode=self.mode,
                 progress=progress,

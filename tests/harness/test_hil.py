@@ -61,10 +61,10 @@ def test_hil_runs_the_whole_path_and_writes_the_report(tmp_path, small_policy):
     assert code == (0 if r["invariants_ok"] else 1)
     assert r["invariants_ok"]
     # 6 commands, SYNC and 12 feedback frames a cycle at the default 100 Hz, plus 7 heartbeats (docs/hil.md).
-    from hotstick.deploy.can_master import frame_bits_worst_case
+    from hotstick.core.can_frames import classic_frame_bits
 
-    per_cycle = 18 * frame_bits_worst_case(8) + frame_bits_worst_case(0)
-    expected = (per_cycle / r["cycle_s"] + 7 * frame_bits_worst_case(1) / 0.05) / 1e6
+    per_cycle = 18 * classic_frame_bits(8) + classic_frame_bits(0)
+    expected = (per_cycle / r["cycle_s"] + 7 * classic_frame_bits(1) / 0.05) / 1e6
     assert r["cycle_s"] == 0.01 and abs(r["bus_load"] - expected) < 0.03, (r["bus_load"], expected)
     log = (out / "bus-0.log").read_text().splitlines()
     assert log and all(line.startswith("(") for line in log)  # candump format
@@ -99,6 +99,38 @@ def test_realtime_mode_runs_on_the_wall_clock(tmp_path, small_policy, arm_proces
     # Both sides asked for SCHED_FIFO (the default --rt-priority); what they got is on record.
     assert set(r["scheduling"]) == {"controller", "arm"}
     assert all(v.startswith(("SCHED_FIFO 50", "SCHED_OTHER (")) for v in r["scheduling"].values())
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_can_fd_carries_the_cyclic_data_in_one_frame_per_drive_each_way(tmp_path, small_policy, mode):
+    # Lockstep on python-can's virtual bus at 500 Hz, and realtime with the arm in its own process on
+    # the udp_multicast bus: every cyclic frame is an FD frame with the bit rate switched, TPDO2 is
+    # gone, the feedback frame is 16 bytes, none is refused, the invariants hold, and the bus load is
+    # what the FD frames' timing gives: under the 70 % ceiling that classic CAN exceeds at this rate.
+    from hotstick.core.can_frames import BusConfig
+
+    out = tmp_path / "fd"
+    hz = 500 if mode == "lockstep" else 250
+    args = ["hil", "--policy", str(small_policy), "--scenario", "paper", "--duration-s", "0.5", "--out", str(out)]
+    code = main([*args, "--can-fd", "--cycle-hz", str(hz), "--mode", mode])
+    r = json.loads((out / "report.json").read_text())
+    assert code == 0 and r["invariants_ok"], r["stops"]
+    assert r["can"] == {"fd": True, "bitrate": 1_000_000, "data_bitrate": 5_000_000}
+    assert r["rejected_frames"] == 0 and r["per_episode"][0]["cycles"] > 0
+    frames = [line.split()[2] for line in (out / "bus-0.log").read_text().splitlines()]
+    feedback = [f for f in frames if f.startswith("181")]
+    commands = [f for f in frames if f.startswith("201")]
+    assert feedback and commands and not any(f.startswith("281") for f in frames)
+    # candump's FD notation: ID##<flags><data>, flags 1 = bit rate switch; 16 bytes are 32 hex digits.
+    assert all(f.startswith("181##1") and len(f.split("##")[1]) == 1 + 32 for f in feedback)
+    assert all(f.startswith("201##1") and len(f.split("##")[1]) == 1 + 16 for f in commands)
+    if mode == "lockstep":
+        bus = BusConfig(1_000_000, 5_000_000)
+        per_cycle = 6 * bus.frame_time_s(8, True) + 6 * bus.frame_time_s(16, True) + bus.frame_time_s(0, False)
+        expected = per_cycle * hz + 7 * bus.frame_time_s(1, False) / 0.05
+        assert abs(r["bus_load"] - expected) < 0.03 and r["bus_load"] <= 0.7, (r["bus_load"], expected)
+        classic = BusConfig()
+        assert (18 * classic.frame_time_s(8, False) + classic.frame_time_s(0, False)) * hz > 1.0
 
 
 def test_realtime_runs_withshort_gil_slices_and_restores_them():

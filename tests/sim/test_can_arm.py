@@ -287,3 +287,31 @@ def test_a_second_master_reads_the_live_state_and_drives_the_state_machine_over_
             assert n3.sdo[0x1017].raw == 50
         finally:
             net.disconnect()
+
+
+def test_on_can_fd_the_object_dictionary_maps_the_16_byte_feedback(request):
+    # A second master reads the PDO set-up over SDO: on FD, TPDO1 maps the 16 bytes the drive sends
+    # and TPDO2 is marked not valid; on classic CAN, the EDS's 8-byte mappings.
+    from hotstick.core.can_frames import VELOCITY_BASE, BusConfig
+
+    for fd in (True, False):
+        channel = f"test-{request.node.name}-{fd}"
+        bus = BusConfig(1_000_000, 5_000_000 if fd else None)
+        with SimulatedArm(SC, SC.episodes[0].q0_rad, channel=channel, bus=bus):
+            net = canopen.Network()
+            net.connect(interface="virtual", channel=channel)
+            try:
+                node = net.add_node(2, str(EDS_PATH))
+                n = node.sdo[0x1A00][0].raw
+                entries = [node.sdo[0x1A00][k].raw for k in range(1, n + 1)]
+                bits = sum(e & 0xFF for e in entries)
+                valid = not node.sdo[0x1801][1].raw >> 31
+                assert node.sdo[0x1801][1].raw & 0x7FF == VELOCITY_BASE + 2
+            finally:
+                net.disconnect()
+        objects = [e >> 16 for e in entries]
+        if fd:
+            assert bits == 128 and not valid
+            assert objects == [0x6041, 0x6064, 0x606C, 0x603F, 0x0006, 0x2011, 0x2012]
+        else:
+            assert bits == 64 and valid and objects == [0x6041, 0x6064, 0x2011, 0x2012]
