@@ -17,6 +17,7 @@ from hotstick.core.robot import DQ_MAX_RAD_S
 from hotstick.deploy.onnx_policy import OnnxPolicy, PolicyLoadError, file_sha256
 from hotstick.harness.backend import Backend
 from hotstick.harness.eval_chunks import EVAL_CHUNK_EPISODES, evaluate_in_chunks
+from hotstick.harness.independent_scenes import IndependentEpisodes, independent_family
 from hotstick.harness.layered_eval import evaluate_through_layer
 from hotstick.harness.staged import StagedPolicy, episode_limit_s
 from hotstick.harness.verify import code_fingerprint
@@ -68,7 +69,13 @@ def episodes_for(scenarios: str, episode: int | None = None, start: str | None =
     """A family name (fresh scenes) or a scenario file (its episodes, cycled); with `episode`, that
     listed episode every time (of a family's default scene). `start` draws the arm's starts from that
     envelope (for a file, each listed episode's start drawn again in its scene); None keeps the
-    family's ready starts or the file's own."""
+    family's ready starts or the file's own. `independent:FAMILY`: fresh scenes drawn by the second,
+    independent path through the envelopes (`harness.independent_scenes`)."""
+    family = independent_family(scenarios)
+    if family is not None:
+        if episode is not None:
+            raise ValueError(f"--episode {episode}: independent scenes are fresh, they have no listed episodes")
+        return IndependentEpisodes(family, start=start or "ready")
     if scenarios in FAMILIES and episode is None:
         return FamilyEpisodes(scenarios, start=start or "ready")
     scenario = scenario_from_arg(scenarios)
@@ -80,7 +87,8 @@ def episodes_for(scenarios: str, episode: int | None = None, start: str | None =
 def episode_limit_for(scenarios: str, episode: int | None, start: str | None) -> float:
     """The simulated seconds an evaluation episode may last: its start kind's limit, or for a
     scenario file's own starts the longest its episodes need, as `hotstick hil` gives."""
-    if start is None and not (scenarios in FAMILIES and episode is None):
+    fresh = (scenarios in FAMILIES or independent_family(scenarios) is not None) and episode is None
+    if start is None and not fresh:
         listed = scenario_from_arg(scenarios).episodes
         return max(episode_limit_s(e) for e in ([listed[episode]] if episode is not None else listed))
     return EPISODE_S[start or "ready"]
@@ -178,7 +186,8 @@ def evaluate_policy(
         recs = episode_records(policy, source, episodes, seed, safety, limit_s, progress)
     s = summarize(recs)
     s.update({"policy": str(path), "scenarios": scenarios, "seed": seed, "algo": policy.algo, "safety": safety})
-    s["start"] = start or ("ready" if scenarios in FAMILIES else "listed")
+    fresh = (scenarios in FAMILIES or independent_family(scenarios) is not None) and episode is None
+    s["start"] = start or ("ready" if fresh else "listed")
     s["episode_time_limit_s"] = limit_s
     s["actor"] = policy.actor
     s["episode"] = episode

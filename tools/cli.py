@@ -76,14 +76,24 @@ class ScenariosGenerate:
     """The start envelope the episodes' arms start from (`hotstick scenarios envelope`)."""
     name: str | None = None
     """Scenario name (default: FAMILY-sSEED)."""
+    generator: Literal["families", "independent"] = "families"
+    """families: the envelopes' generator the policies train on (sim/families.py); independent: a
+    second generator written from DESIGN.md's envelopes alone, with its own sampling
+    (harness/independent_scenes.py; no --voltage-kv)."""
 
     def run(self) -> int:
         from hotstick.core.scenario import save_scenario
+        from hotstick.harness import independent_scenes
         from hotstick.sim.families import generate
 
         if self.n < 1:
             return _err(f"--n {self.n}: at least one episode")
-        sc = generate(self.family, self.seed, self.n, name=self.name, voltage_kv=self.voltage_kv, start=self.start)
+        if self.generator == "independent":
+            if self.voltage_kv is not None:
+                return _err("--voltage-kv: the independent generator draws the voltage class itself")
+            sc = independent_scenes.generate(self.family, self.seed, self.n, self.start, self.name)
+        else:
+            sc = generate(self.family, self.seed, self.n, name=self.name, voltage_kv=self.voltage_kv, start=self.start)
         save_scenario(sc, self.out)
         print(
             f"wrote {self.out}: {self.family}, {sc.voltage_kv:g} kV, clearance {sc.clearance_m:.2f} m, "
@@ -194,7 +204,9 @@ class Eval:
     policy: Path
     """A checkpoint (runs/NAME/policy.pt or checkpoint.pt) or an exported .onnx artifact."""
     scenarios: str = "paper"
-    """A scenario file (its episodes, cycled) or a family name (fresh scenes drawn with --seed)."""
+    """A scenario file (its episodes, cycled), a family name (fresh scenes drawn with --seed), or
+    independent:FAMILY (fresh scenes drawn by a second generator written from DESIGN.md's envelopes
+    alone, harness/independent_scenes.py)."""
     episodes: int = 100
     seed: int = 20_000
     """Seed of the drawn episodes; keep it apart from training seeds."""
