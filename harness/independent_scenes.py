@@ -17,8 +17,9 @@ Where DESIGN.md leaves a choice open, the choice made here:
 - `stowed`: base yaw within +-70 deg of facing -x, the upper arm lowered (30-75 deg from vertical,
   either way), the elbow folded back 115-160 deg, the wrists anywhere; kept when the flange is within
   0.55 m of the shoulder and the elbow below 0.75 m;
-- a start keeps 30 mm from obstacles and the ground and the MAD plus the position uncertainty plus 50 mm
-  from energized conductors; a target's witness keeps the MAD plus the uncertainty plus 50 mm.
+- a start keeps the arm and the tool 30 mm from obstacles, the ground and the conductors (the arm beyond
+  the MAD plus the position uncertainty plus 50 mm); a target's witness keeps the arm 20 mm from
+  obstacles, the tool 20 mm from the other conductors, and the MAD plus the uncertainty plus 50 mm.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from collections.abc import Callable
 import numpy as np
 
 from hotstick.core.clearance import minimum_approach_distance_m
+from hotstick.core.geometry import segment_pair_distances
 from hotstick.core.ik import solve_point_ik
 from hotstick.core.kinematics import Kinematics
 from hotstick.core.observation import N_ARM, ObservationBuilder
@@ -160,6 +162,9 @@ class SceneChecks:
         self.conductor_keep_m = (
             scenario.position_uncertainty_m + CONDUCTOR_EXTRA_M if scenario.conductors else -math.inf
         )
+        nc = self.scene.n_conductors
+        self._conductors = (self.scene.hazard_segments_m[:nc], self.scene.hazard_radii_m[:nc])
+        self._tool_radius = np.array([self.kin.capsules[-1].radius_m])
 
     def self_contact(self, q: np.ndarray) -> bool:
         """Whether MuJoCo finds two of the arm's (or the tool's) geoms in contact at q."""
@@ -169,13 +174,26 @@ class SceneChecks:
         g1, g2 = data.contact.geom1[: data.ncon], data.contact.geom2[: data.ncon]
         return bool(np.any(self._arm_geom[g1] & self._arm_geom[g2]))
 
+    def tool_to_conductors_m(self, q: np.ndarray) -> np.ndarray:
+        """Surface distance of the tool to each conductor (none without a tool or conductors)."""
+        if self.scenario.tool is None or not self.scenario.conductors:
+            return np.zeros(0)
+        tool = self.kin.segments(q)[-1:]
+        return segment_pair_distances(tool, self._tool_radius, *self._conductors).distance_m[0]
+
     def clear(self, q: np.ndarray, target_conductor: int, gap_m: float, tool_gap_m: float) -> bool:
         """Conductive arm beyond the MAD and the keep distance, arm `gap_m` and tool `tool_gap_m` from
-        obstacles and the ground, and no contact of the arm with itself."""
+        obstacles, the ground and every conductor but the target (-1: every one), and no contact of the
+        arm with itself."""
         _, c = self.obs.build(q, np.zeros(N_JOINTS), np.zeros(3), target_conductor)
         if float(np.min(c.conductor_margin_m)) < self.conductor_keep_m:
             return False
         if float(np.min(c.obstacle_distance_m[:N_ARM])) < gap_m or float(c.obstacle_distance_m[N_ARM]) < tool_gap_m:
+            return False
+        to_conductors = self.tool_to_conductors_m(q)
+        if target_conductor >= 0:
+            to_conductors = np.delete(to_conductors, target_conductor)  # the tool may touch its own
+        if to_conductors.size and float(to_conductors.min()) < max(tool_gap_m, 0.02):
             return False
         return not self.self_contact(q)
 

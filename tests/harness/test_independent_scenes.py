@@ -117,3 +117,10 @@ def test_eval_runs_on_independent_scenes(tmp_path, capsys):
     args = ["scenarios", "generate", "--family", "liveline", "--generator", "independent", "--n", "2"]
     assert main([*args, "--out", str(gen)]) == 0
     assert len(json.loads(gen.read_text())["episodes"]) == 2
+
+
+def test_a_start_keeps_the_tool_off_every_conductor():
+    sc = ind.generate("liveline", 8, 6, "any")
+    checks = ind.SceneChecks(sc)
+    for ep in sc.episodes:
+        assert checks.tool_to_conductors_m(ep.q0_rad).min() >= ind.START_GAP_M
