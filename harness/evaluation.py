@@ -24,6 +24,7 @@ from hotstick.harness.verify import code_fingerprint
 from hotstick.learn.checkpoint import CheckpointError
 from hotstick.learn.evaluate import EpisodeRecord, run_episodes, summarize
 from hotstick.learn.policies import Policy, deployed_actor_of, load_policy, task_for_training_config
+from hotstick.learn.run_files import code_version
 from hotstick.learn.tasks import evaluation_task_for
 from hotstick.sim.episodes import (
     EpisodeSource,
@@ -189,6 +190,7 @@ def evaluate_policy(
     fresh = (scenarios in FAMILIES or independent_family(scenarios) is not None) and episode is None
     s["start"] = start or ("ready" if fresh else "listed")
     s["episode_time_limit_s"] = limit_s
+    s["code_version"] = code_version()
     s["actor"] = policy.actor
     s["episode"] = episode
     # The command path the policy was evaluated on (its training's): the layer, when on, drives it instead.

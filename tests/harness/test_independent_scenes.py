@@ -111,6 +111,7 @@ def test_eval_runs_on_independent_scenes(tmp_path, capsys):
     assert main([*args, "--episodes", "3", "--seed", "4", "--quiet", "--json", str(out)]) == 0
     r = json.loads(out.read_text())
     assert r["episodes"] == 3 and r["scenarios"] == "independent:paper" and r["start"] == "ready"
+    assert r["code_version"] and r["code_version"] != "unknown"  # the commit the figures came from
     assert main(["eval", "--policy", str(shipped_policy("paper")), "--scenarios", "independent:moon"]) != 0
     assert "independent:liveline or independent:paper" in capsys.readouterr().err
     gen = tmp_path / "scene.json"
