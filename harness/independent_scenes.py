@@ -148,15 +148,14 @@ class SceneChecks:
     """Clearance and contact of configurations in one scene, with the contract's code and MuJoCo's."""
 
     def __init__(self, scenario: Scenario) -> None:
-        from dm_control import mujoco
-
         from hotstick.sim.mjcf import build_mjcf
+        from hotstick.sim.task import CommandedPhysics
 
         self.scenario = scenario
         self.kin = Kinematics(RobotDescription(tool=scenario.tool))
         self.scene = SceneGeometry.from_scenario(scenario)
         self.obs = ObservationBuilder(self.kin, self.scene)
-        self.physics = mujoco.Physics.from_xml_string(build_mjcf(scenario))
+        self.physics = CommandedPhysics.from_xml_string(build_mjcf(scenario))  # the simulator's model
         names = [self.physics.model.id2name(i, "geom") or "" for i in range(self.physics.model.ngeom)]
         self._arm_geom = np.array([n in ARM_GEOMS for n in names])
         self.conductor_keep_m = (
