@@ -233,6 +233,8 @@ class ObservationBuilder:
         if key not in self._cache:
             self._cache[key] = CompiledFunction(_build_function(self.kin.symbolic, nc, no))
         self._fn = self._cache[key]
+        if getattr(self._fn, "owner", (None,))[0] is self:
+            self._fn.owner = None  # bound to this builder's previous scene: bind the new one on the next build
         table = np.concatenate([scene.hazard_segments_m.reshape(-1, 6), scene.hazard_radii_m[:, None]], axis=1)
         self._hazards = table.ravel()
         self._clearance = np.array([scene.clearance_m])
@@ -240,7 +242,6 @@ class ObservationBuilder:
         self._tool_skip = {-1: np.zeros(nc)}
         for j in range(nc):
             self._tool_skip[j] = np.eye(nc)[j]
-        self._bound_target = None
 
     def _bind(self, target_conductor: int) -> None:
         # The compiled function is shared by builders of the same scene shape: bind this scene's

@@ -106,3 +106,18 @@ def test_builders_sharing_a_compiled_function_do_not_mix_scenes():
     b.build(HOME_Q_RAD, np.zeros(6), np.zeros(3), 1)
     again, _ = a.build(HOME_Q_RAD, np.zeros(6), np.zeros(3), 0)
     np.testing.assert_array_equal(first, again)
+
+
+def test_a_builder_moved_to_another_scene_of_the_same_shape_sees_the_new_one():
+    # The compiled function is shared by scene shape; a builder that bound it last must bind again
+    # after set_scene, or it would keep measuring the old scene's hazards.
+    sc = default_scenario("liveline")
+    kin = Kinematics(RobotDescription(tool=sc.tool))
+    scene = SceneGeometry.from_scenario(sc)
+    moved = scene.shifted(np.full((3, 3), 0.2))
+    a = ObservationBuilder(kin, scene)
+    a.build(HOME_Q_RAD, np.zeros(6), np.zeros(3), 0)
+    a.set_scene(moved)
+    after, _ = a.build(HOME_Q_RAD, np.zeros(6), np.zeros(3), 0)
+    fresh, _ = ObservationBuilder(kin, moved).build(HOME_Q_RAD, np.zeros(6), np.zeros(3), 0)
+    np.testing.assert_array_equal(after, fresh)
