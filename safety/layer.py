@@ -159,7 +159,7 @@ class SafetyLayer:
                     self._refused_in_row += 1
                     at_rest = not np.any(np.abs(verified.dq_rad_s) > 1e-3)
                     if at_rest or self._refused_in_row >= self.cfg.monitor_backup_cycles:
-                        self.brake(f"monitor: {mon.reason}")
+                        self.brake(f"monitor: {self.monitor.explain_refusal(mon)}")
                     else:
                         backup = True
         if (self.braking or backup) and self.smoother.state is previous and previous is not verified:

@@ -47,6 +47,7 @@ _TOL = 1e-6
 START_TOLERANCE_M = 1e-4
 """How much closer than at the start a row already inside its threshold may come (numerical slack)."""
 REFINE_DEPTH = 2
+CLEARANCE_REFUSAL = "clearance at the setpoint or along its stop"
 """Levels of finer sampling for a stop interval whose bound fails (each divides it by stop_samples)."""
 
 
@@ -181,6 +182,8 @@ class Monitor:
         self._d_min = self.rows.d_min[active]
         self._floor = self._d_min.copy()
         self._tight = False
+        self._refused_stop: float | None = None
+        """The duration of the last check's stop when it was refused on clearance (see explain_refusal)."""
         self._fn.bind(6, self._floor)
         table = np.concatenate([scene.hazard_segments_m.reshape(-1, 6), scene.hazard_radii_m[:, None]], axis=1)
         self._fn.bind(4, kinematics.tool_params)
@@ -279,11 +282,19 @@ class Monitor:
         # swings about its base: the tip's worst-case reach counts for the whole capsule).
         lowest = self._scan(float(at_samples[0]), between, 0.0, duration / self._samples, REFINE_DEPTH)
         if not lowest >= 0.0:
-            why = f"clearance at the setpoint or along its stop ({self._closest_on_stop(duration)})"
-            return MonitorResult(False, why, lowest, duration)
+            self._refused_stop = duration
+            return MonitorResult(False, CLEARANCE_REFUSAL, lowest, duration)
         if self._tight:
             self._raise_floor(d_setpoint)
         return MonitorResult(True, "", lowest, duration)
+
+    def explain_refusal(self, result: MonitorResult) -> str:
+        """`result`'s reason, for a clearance refusal with where the refused stop comes closest: the
+        row, its slack and the time into the stop. Only for the last `check` (its stop is the one
+        kept); 40 exact evaluations, so asked for when a refusal ends in a brake, not every cycle."""
+        if result.ok or result.reason != CLEARANCE_REFUSAL or self._refused_stop is None:
+            return result.reason
+        return f"{CLEARANCE_REFUSAL} ({self._closest_on_stop(self._refused_stop)})"
 
     def rearm(self, q_rad: np.ndarray) -> None:
         """The arm starts (or restarts) at rest at `q_rad`. A row it already holds tighter than the

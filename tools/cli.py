@@ -481,6 +481,53 @@ class Hil:
 
 
 @dataclass
+class Soak:
+    """Realtime HIL over a stream of fresh liveline episodes for a stretch of wall time: the controller
+    process's memory, open files and threads between episodes, deadline misses per minute, the
+    invariants per episode (harness/soak.py)."""
+
+    minutes: float = 30.0
+    """Wall time to run for (the episode under way when it is up is the last)."""
+    policy: Path | None = None
+    """The ONNX policy (default: the shipped liveline policy)."""
+    out: Path = Path("runs/soak")
+    cycle_hz: float = 100.0
+    seed: int = 0
+    """Seed of the first scene; each next scene takes the next seed."""
+    rt_priority: int = 50
+    """SCHED_FIFO priority (1-99) of the controller and the arm; 0 leaves the scheduler alone."""
+
+    def run(self) -> int:
+        from hotstick.deploy.shipped import shipped_policy
+        from hotstick.harness.soak import soak
+
+        def progress(row: dict) -> None:
+            print(
+                f"  {row['ended_s'] / 60:5.1f} min: scene {row['scene_seed']} episode {row['episode']} "
+                f"{'success' if row['success'] else 'no success'}, {row['deadline_misses']} misses of "
+                f"{row['cycles']} cycles, RSS {row['rss_mib']:.0f} MiB, {row['open_fds']} fds, "
+                f"{row['threads']} threads{'' if row['invariants_ok'] else ', INVARIANT BROKEN'}",
+                file=sys.stderr,
+                flush=True,
+            )
+
+        policy = self.policy or shipped_policy("liveline")
+        r = soak(policy, self.out, self.minutes, 1.0 / self.cycle_hz, self.seed, self.rt_priority, progress)
+        g = r["growth_per_episode"]
+        print(
+            f"{r['episodes']} episodes, {r['control_s']:.0f} s of control in {self.minutes:g} min; "
+            f"deadline misses {r['deadline_misses']} of {r['cycles']} cycles ({100 * r['deadline_miss_rate']:.2f} %); "
+            f"invariants held in {r['invariants_ok_episodes']} of {r['episodes']}"
+        )
+        print(
+            f"RSS {r['start']['rss_mib']:.0f} -> {r['end']['rss_mib']:.0f} MiB ({g['rss_mib']:+.2f} MiB an episode), "
+            f"open fds {r['start']['open_fds']} -> {r['end']['open_fds']}, "
+            f"threads {r['start']['threads']} -> {r['end']['threads']}; wrote {self.out / 'soak.json'}"
+        )
+        return 0 if r["invariants_ok"] else 1
+
+
+@dataclass
 class HilFaults:
     """Every fault kind once, injected while the policy moves the arm (lockstep HIL): detection and
     reaction times, the fault catalogue of docs/hil.md."""
@@ -761,6 +808,7 @@ Command = (
     | Annotated[VerifySafety, tyro.conf.subcommand("verify-safety")]
     | Annotated[Hil, tyro.conf.subcommand("hil")]
     | Annotated[HilFaults, tyro.conf.subcommand("hil-faults")]
+    | Annotated[Soak, tyro.conf.subcommand("soak")]
     | Annotated[Render, tyro.conf.subcommand("render")]
     | Annotated[Scenarios, tyro.conf.subcommand("scenarios")]
     | Annotated[Bench, tyro.conf.subcommand("bench")]

@@ -107,8 +107,9 @@ def test_a_stop_that_sweeps_through_a_conductor_between_its_samples_is_refused()
     assert res.min_slack_m < 0.0
     # The refusal says where: the tool against the conductor, partway into the stop (not at its
     # start, which is 7 cm clear).
-    where = re.search(r"\(tool / (.+?) ([-+]\d+) mm at ([\d.]+) s of a ([\d.]+) s stop\)", res.reason)
-    assert where is not None, res.reason
+    why = on_path.explain_refusal(res)
+    where = re.search(r"\(tool / (.+?) ([-+]\d+) mm at ([\d.]+) s of a ([\d.]+) s stop\)", why)
+    assert where is not None, why
     assert 0.0 < float(where.group(3)) < float(where.group(4))
     # A slow swing of the tool onto the same conductor is no strike: the wrist at 0.3 rad/s stops
     # within a few centimetres, and the check lets it through where it does not reach the conductor.
