@@ -12,6 +12,7 @@ run. Deadline misses are counted per minute of wall time, and the invariants per
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import shutil
@@ -33,13 +34,18 @@ EPISODES_PER_SCENE = 10
 
 
 def process_resources() -> dict[str, float]:
-    """This process's resident memory (MiB), open file descriptors and threads."""
+    """This process's resident memory (MiB), live Python objects, open file descriptors and threads,
+    after a full collection: the controller keeps the collector out of its cycle (`deploy.gc_quiet`),
+    and on a heap this large the interpreter seldom runs a full collection on its own, so garbage
+    from earlier episodes would otherwise read as growth."""
+    gc.collect()
     rss_kib = 0
     for line in Path("/proc/self/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
             rss_kib = int(line.split()[1])
     return {
         "rss_mib": rss_kib / 1024,
+        "python_objects": len(gc.get_objects()),
         "open_fds": len(os.listdir("/proc/self/fd")),
         "threads": threading.active_count(),
     }

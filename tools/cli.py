@@ -505,7 +505,8 @@ class Soak:
             print(
                 f"  {row['ended_s'] / 60:5.1f} min: scene {row['scene_seed']} episode {row['episode']} "
                 f"{'success' if row['success'] else 'no success'}, {row['deadline_misses']} misses of "
-                f"{row['cycles']} cycles, RSS {row['rss_mib']:.0f} MiB, {row['open_fds']} fds, "
+                f"{row['cycles']} cycles, RSS {row['rss_mib']:.0f} MiB, {row['python_objects']} objects, "
+                f"{row['open_fds']} fds, "
                 f"{row['threads']} threads{'' if row['invariants_ok'] else ', INVARIANT BROKEN'}",
                 file=sys.stderr,
                 flush=True,
@@ -521,7 +522,8 @@ class Soak:
         )
         print(
             f"RSS {r['start']['rss_mib']:.0f} -> {r['end']['rss_mib']:.0f} MiB ({g['rss_mib']:+.2f} MiB an episode), "
-            f"open fds {r['start']['open_fds']} -> {r['end']['open_fds']}, "
+            f"Python objects {r['start']['python_objects']} -> {r['end']['python_objects']} "
+            f"({g['python_objects']:+.0f} an episode), open fds {r['start']['open_fds']} -> {r['end']['open_fds']}, "
             f"threads {r['start']['threads']} -> {r['end']['threads']}; wrote {self.out / 'soak.json'}"
         )
         return 0 if r["invariants_ok"] else 1

@@ -12,7 +12,7 @@ def test_growth_is_the_slope_after_the_warm_up():
 
 
 def test_summary_bins_misses_by_minute_and_checks_every_episode():
-    start = {"rss_mib": 300.0, "open_fds": 40, "threads": 9}
+    start = {"rss_mib": 300.0, "python_objects": 10**6, "open_fds": 40, "threads": 9}
     rows = [
         {"ended_s": 30.0, "cycles": 1000, "deadline_misses": 2, "success": True, "invariants_ok": True, **start},
         {"ended_s": 70.0, "cycles": 1000, "deadline_misses": 0, "success": False, "invariants_ok": True, **start},
@@ -27,7 +27,7 @@ def test_summary_bins_misses_by_minute_and_checks_every_episode():
 
 def test_process_resources_are_this_process():
     r = process_resources()
-    assert r["rss_mib"] > 10 and r["open_fds"] >= 3 and r["threads"] >= 1
+    assert r["rss_mib"] > 10 and r["open_fds"] >= 3 and r["threads"] >= 1 and r["python_objects"] > 1000
 
 
 def test_a_short_soak_runs_realtime_episodes_and_writes_its_report(tmp_path, capsys):
@@ -37,7 +37,7 @@ def test_a_short_soak_runs_realtime_episodes_and_writes_its_report(tmp_path, cap
     assert main(["soak", "--minutes", "0.05", "--out", str(out)]) == 0
     r = json.loads((out / "soak.json").read_text())
     assert r["episodes"] >= 1 and r["cycles"] > 0 and r["invariants_ok"]
-    assert set(r["start"]) == set(r["end"]) == {"rss_mib", "open_fds", "threads"}
+    assert set(r["start"]) == set(r["end"]) == {"rss_mib", "python_objects", "open_fds", "threads"}
     assert len(r["deadline_misses_per_minute"]) >= 1 and sum(r["deadline_misses_per_minute"]) == r["deadline_misses"]
     assert (out / "soak.png").stat().st_size > 2000
     assert not [p for p in out.iterdir() if p.name.startswith("soak-")]  # the episodes' scratch is gone
