@@ -186,7 +186,8 @@ def fd_frame_bits(data_len: int) -> tuple[int, int]:
     """(bits at the nominal rate, bits at the data rate) of a CAN FD frame with an 11-bit id and the
     bit rate switched (ISO 11898-1:2015), worst-case stuffing.
 
-    Nominal: SOF, identifier, RRS, IDE, FDF, res, BRS (17 bits, up to 4 stuff bits), then ACK slot and
+    Nominal: SOF, identifier, RRS, IDE, FDF, res, BRS (17 bits; 4 stuff bits counted, one more than
+    can occur, as FDF, res and BRS break a run), then ACK slot and
     delimiter, EOF and interframe (12). Data rate: ESI, DLC and the data (dynamic stuffing goes on from
     the arbitration field: one bit per 4 over the whole stretch), the stuff count (4), the CRC (17
     bits up to 16 data bytes, 21 beyond) with its fixed stuff bits (one before the stuff count and one

@@ -16,6 +16,7 @@ import os
 import shutil
 import subprocess
 import tempfile
+import threading
 import warnings
 from pathlib import Path
 
@@ -99,12 +100,16 @@ class CompiledFunction:
             self._buf.set_arg(i, memoryview(a))
         for i, r in enumerate(self._res):
             self._buf.set_res(i, memoryview(r))
+        self.lock = threading.Lock()
+        """Held by callers that share this function across threads around `bind` and `call_free`
+        (the buffers are shared: another thread's inputs could land between a copy and the call)."""
 
     def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
-        for dst, src in zip(self._args, args, strict=True):
-            np.copyto(dst, np.ravel(src))
-        self._eval()
-        return [r.copy() for r in self._res]
+        with self.lock:
+            for dst, src in zip(self._args, args, strict=True):
+                np.copyto(dst, np.ravel(src))
+            self._eval()
+            return [r.copy() for r in self._res]
 
     def bind(self, index: int, value: np.ndarray) -> None:
         """Set input `index` for the calls of `call_free` (inputs that change per scene, not per call)."""

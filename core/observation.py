@@ -233,7 +233,8 @@ class ObservationBuilder:
         if key not in self._cache:
             self._cache[key] = CompiledFunction(_build_function(self.kin.symbolic, nc, no))
         self._fn = self._cache[key]
-        if getattr(self._fn, "owner", (None,))[0] is self:
+        owner = getattr(self._fn, "owner", None)
+        if owner is not None and owner[0] is self:
             self._fn.owner = None  # bound to this builder's previous scene: bind the new one on the next build
         table = np.concatenate([scene.hazard_segments_m.reshape(-1, 6), scene.hazard_radii_m[:, None]], axis=1)
         self._hazards = table.ravel()
@@ -267,9 +268,10 @@ class ObservationBuilder:
         `last_command_rad_s` is the setpoint velocity most recently sent to the drives and
         `setpoint_accel_rad_s2` that setpoint's acceleration (zeros at rest, and the acceleration zero
         without jerk limiting): with a command in flight, (q, dq) alone do not say where the arm is going."""
-        if getattr(self._fn, "owner", None) != (self, target_conductor):
-            self._bind(target_conductor)
-        geo, margin, o_dist, tip, ground = self._fn.call_free(_FREE, q, dq, target_xyz)
+        with self._fn.lock:  # shared by builders of this scene shape, in any thread (the arm's clock too)
+            if getattr(self._fn, "owner", None) != (self, target_conductor):
+                self._bind(target_conductor)
+            geo, margin, o_dist, tip, ground = self._fn.call_free(_FREE, q, dq, target_xyz)
         obs = np.empty(LAYOUT.size)
         obs[:_N_GEO] = geo
         obs[_CMD] = 0.0 if last_command_rad_s is None else last_command_rad_s

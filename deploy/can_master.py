@@ -26,6 +26,7 @@ import numpy as np
 
 from hotstick.core import cia402
 from hotstick.core.can_frames import (
+    CLASSIC_FRAME_LEN,
     COMMAND_BASE,
     CONTROLLER_NODE_ID,
     EDS_PATH,
@@ -105,7 +106,7 @@ class CanMaster:
         echo = self._logger is not None and not log_tap
         self.network.connect(interface=interface, channel=channel, receive_own_messages=echo, **options)
         self.nodes = {i: self.network.add_node(i, str(EDS_PATH)) for i in NODE_IDS}
-        feedback_len = FD_FEEDBACK_LEN if self.bus.fd else 8
+        feedback_len = FD_FEEDBACK_LEN if self.bus.fd else CLASSIC_FRAME_LEN
         self._rx = {i: E2EReceiver(FEEDBACK_BASE + i, feedback_len) for i in NODE_IDS}
         self._rxv = {i: E2EReceiver(VELOCITY_BASE + i) for i in NODE_IDS}
         nan = np.full(N_JOINTS, np.nan)
@@ -123,7 +124,8 @@ class CanMaster:
         """False, or why the bus refused a frame (latched)."""
         for i in NODE_IDS:
             self.network.subscribe(FEEDBACK_BASE + i, self._on_feedback)
-            self.network.subscribe(VELOCITY_BASE + i, self._on_velocity)
+            if not self.bus.fd:  # on FD the feedback frame carries the velocity; TPDO2 is not sent
+                self.network.subscribe(VELOCITY_BASE + i, self._on_velocity)
             self.network.subscribe(0x80 + i, self._on_emcy)
         self._closed = False
 

@@ -139,7 +139,10 @@ class Injector:
                 frame = bytearray(protect(payload, 3, cob))
                 frame[2] ^= 0x04  # one bit flipped on the wire
                 with ctl.master.network.send_lock:
-                    ctl.master.network.bus.send(can.Message(arbitration_id=cob, data=bytes(frame), is_fd=fd))
+                    msg = can.Message(
+                        arbitration_id=cob, data=bytes(frame), is_extended_id=False, is_fd=fd, bitrate_switch=fd
+                    )
+                    ctl.master.network.bus.send(msg)
                 time.sleep(0.005)
                 fb = ctl.master.snapshot()
             elif f.kind == "feedback_jump":

@@ -37,7 +37,7 @@ from hotstick.deploy.scheduling import realtime_priority
 from hotstick.harness.arm_process import arm_elsewhere, arm_stats
 from hotstick.harness.hil_report import markdown, write_plots
 from hotstick.harness.staged import episode_limit_s
-from hotstick.sim.can_arm import SimulatedArm
+from hotstick.sim.can_arm import DRIVE_HEARTBEAT_MS, SimulatedArm
 
 
 @contextlib.contextmanager
@@ -129,7 +129,7 @@ def run_episode(
     # Bus time: cycles x period in lockstep; in realtime the wall time the run took (the drives
     # send on their own clock, enabling included).
     sim_s = max(cycles, 1) * cycle_s if mode == "lockstep" else run_wall_s
-    heartbeat_s = 7 * bus.frame_time_s(1, fd_frame=False) * sim_s / 0.05  # 6 drives at 100 ms, controller at 50 ms
+    heartbeat_s = heartbeat_frames_per_s(master.heartbeat_ms) * bus.frame_time_s(1, fd_frame=False) * sim_s
     busy_s = sum(bus.frame_time_s(n, fd) for _, n, fd in frames) + heartbeat_s
     tel = ctl.telemetry.columns()
     np.savez(out / f"telemetry-{k}.npz", **tel)
@@ -165,6 +165,11 @@ def run_episode(
         "arm_process": arm_process,
         "scheduling": {"controller": scheduling, "arm": arm_scheduling},
     }
+
+
+def heartbeat_frames_per_s(controller_ms: float, drive_ms: float = DRIVE_HEARTBEAT_MS) -> float:
+    """Heartbeat frames a second on the bus: six drives' and the controller's."""
+    return 6 * 1000.0 / drive_ms + 1000.0 / controller_ms
 
 
 def _percentiles(values: list[float]) -> dict:

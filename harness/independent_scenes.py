@@ -12,7 +12,8 @@ detection on the simulator's model, and the joint-space pieces with `core.robot.
 
 Where DESIGN.md leaves a choice open, the choice made here:
 - the cross-arm lies at a point along the line drawn within +-0.6 m of the base's foot point, spans the
-  three phases with 0.15-0.45 m of overhang each side, 0.08-0.14 m wide and 0.08-0.14 m tall;
+  three phases with 0.15-0.45 m of overhang each side (drawn apart, so the pole under its middle is
+  not always under the middle phase), 0.08-0.14 m wide and 0.08-0.14 m tall;
 - `ready`: the ready pose with independent Gaussian noise, 0.12 rad per joint, clipped at 0.3 rad;
 - `stowed`: base yaw within +-70 deg of facing -x, the upper arm lowered (30-75 deg from vertical,
   either way), the elbow folded back 115-160 deg, the wrists anywhere; kept when the flange is within
@@ -92,7 +93,7 @@ def liveline_scene(rng: np.random.Generator, name: str) -> Scenario:
         half_extents_m=np.array([0.5 * length, 0.5 * _uniform(rng, 0.08, 0.14), half_height]),
         yaw_rad=yaw,
     )
-    pole_xy = nearest * out + spacing * out + station * line  # under the cross-arm's middle phase
+    pole_xy = middle  # under the cross-arm's middle
     pole = Obstacle(
         "pole",
         "cylinder",

@@ -7,7 +7,9 @@ arm's process. Between episodes the controller's process is measured: its reside
 file descriptors and its threads. A leak in any of the per-episode resources shows as growth over the
 run. Deadline misses are counted per minute of wall time, and the invariants per episode.
 
-    runs/soak/NAME/soak.json  soak.png
+    OUT/soak.json  soak.png   (`hotstick soak --out OUT`)
+
+An episode's deadline misses count in the minute the episode ended (episodes last at most 30 s).
 """
 
 from __future__ import annotations

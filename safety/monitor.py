@@ -47,8 +47,9 @@ _TOL = 1e-6
 START_TOLERANCE_M = 1e-4
 """How much closer than at the start a row already inside its threshold may come (numerical slack)."""
 REFINE_DEPTH = 2
-CLEARANCE_REFUSAL = "clearance at the setpoint or along its stop"
 """Levels of finer sampling for a stop interval whose bound fails (each divides it by stop_samples)."""
+CLEARANCE_REFUSAL = "clearance at the setpoint or along its stop"
+"""The reason of a refusal on clearance (`Monitor.explain_refusal` says where)."""
 
 
 @dataclass(frozen=True)
@@ -178,7 +179,8 @@ class Monitor:
             [at_samples, per_interval, ca.mmin(room), d[:, 0]],
         )
         self._fn = CompiledFunction(fn)
-        self._rows_at = one  # uncompiled: only to say what failed when a setpoint is refused
+        self._rows_at = one  # uncompiled: for a re-arm's distances
+        self._active = active
         self._d_min = self.rows.d_min[active]
         self._floor = self._d_min.copy()
         self._tight = False
@@ -251,6 +253,7 @@ class Monitor:
         return lowest
 
     def check(self, sp: Setpoint, previous: Setpoint) -> MonitorResult:
+        self._refused_stop = None
         q, dq, ddq = sp.q_rad, sp.dq_rad_s, sp.ddq_rad_s2
         if not np.isfinite(q.sum() + dq.sum() + ddq.sum()):
             return MonitorResult(False, "non-finite setpoint", float("nan"), 0.0)
@@ -291,7 +294,8 @@ class Monitor:
     def explain_refusal(self, result: MonitorResult) -> str:
         """`result`'s reason, for a clearance refusal with where the refused stop comes closest: the
         row, its slack and the time into the stop. Only for the last `check` (its stop is the one
-        kept); 40 exact evaluations, so asked for when a refusal ends in a brake, not every cycle."""
+        kept); 40 exact evaluations (about 1 ms), so asked for when a refusal ends in a brake, not
+        every cycle."""
         if result.ok or result.reason != CLEARANCE_REFUSAL or self._refused_stop is None:
             return result.reason
         return f"{CLEARANCE_REFUSAL} ({self._closest_on_stop(self._refused_stop)})"
@@ -318,11 +322,10 @@ class Monitor:
         """Where the refused stop (the last one computed) comes closest: the row, its slack and the time
         into the stop, from `samples` exact evaluations; a slack >= 0 there means the stop was refused
         on the bound between the monitor's samples, not at a sample."""
-        tool, haz = self._tool, self._table
         worst = (np.inf, 0, 0.0)
         for t in np.linspace(0.0, duration, samples + 1):
             q, _, _ = self._traj.at_time(float(t)) if t > 0 else (self._qs[0], None, None)
-            slack = np.asarray(self._rows_at(np.asarray(q, float), tool, haz)).ravel() - self._floor
+            slack = self.rows.evaluate(np.asarray(q, float))[0][self._active] - self._floor
             k = int(np.argmin(slack))
             if slack[k] < worst[0]:
                 worst = (float(slack[k]), k, float(t))

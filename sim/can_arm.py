@@ -63,6 +63,8 @@ EMCY_HISTORY = 4
 FD_FEEDBACK_MAPPING = (0x60410010, 0x60640020, 0x606C0020, 0x603F0010, 0x00060010, 0x20110008, 0x20120008)
 """TPDO1's mapping on CAN FD (0x1A00 sub 1-7): statusword, position, velocity, error code, 16 reserved
 bits (dummy UNSIGNED16), alive counter, CRC: the 16 bytes of `core.can_frames.pack_feedback_fd`."""
+DRIVE_HEARTBEAT_MS = 100
+"""The drives' producer heartbeat time (0x1017) unless told otherwise."""
 SYNC_GRACE = 1.5
 """Realtime: periods the drives wait for a SYNC before their own clock starts the cycle."""
 
@@ -188,7 +190,7 @@ class SimulatedArm:
         channel: str = "hotstick",
         bus: BusConfig | None = None,
         cycle_s: float = 0.002,
-        heartbeat_ms: int = 100,
+        heartbeat_ms: int = DRIVE_HEARTBEAT_MS,
         consumer_timeout_ms: int = 150,
         mode: str = "lockstep",
         bus_options: dict | None = None,

@@ -180,12 +180,19 @@ def main(argv: list[str] | None = None) -> int:
     }
     if sb3 is not None:
         ratio = stats["ours"]["median"] / stats["sb3_td3"]["median"]
-        print(f"ours / SB3 (median): {ratio:.2f}x; ours / floor: {stats['ours']['median'] / floor_ms:.2f}x")
+        # SB3's train() samples its own buffer; ours is timed on a fixed batch: the fair peer is
+        # SB3's time less its sample's.
+        update_only = stats["ours"]["median"] / (stats["sb3_td3"]["median"] - stats["sb3_sample"]["median"])
+        print(
+            f"ours / SB3 (median): {ratio:.2f}x, {update_only:.2f}x against SB3 less its sample; "
+            f"ours / floor: {stats['ours']['median'] / floor_ms:.2f}x"
+        )
         figures |= {
             "sb3_td3_ms_median": stats["sb3_td3"]["median"],
             "sb3_td3_ms_p99": stats["sb3_td3"]["p99"],
             "sb3_sample_ms_median": stats["sb3_sample"]["median"],
             "ours_over_sb3": ratio,
+            "ours_over_sb3_less_sample": update_only,
         }
     write_bench_json(args.json, "update", figures, watch)
     return 0

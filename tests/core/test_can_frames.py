@@ -90,7 +90,8 @@ def test_frame_times_on_the_wire():
     assert classic_frame_bits(8) == 135 and classic_frame_bits(0) == 55
     # FD, bit rate switched: 33 bits at the nominal rate whatever the data; the data phase grows by 8
     # bits a byte plus their stuff bits, and the CRC grows from 17 to 21 bits beyond 16 bytes.
-    assert fd_frame_bits(8)[0] == fd_frame_bits(64)[0] == 33
+    assert fd_frame_bits(8) == (33, 114) and fd_frame_bits(16) == (33, 194) and fd_frame_bits(64) == (33, 679)
+    assert fd_frame_bits(0) == (33, 34)  # a frame with no data: its control and CRC fields alone
     assert fd_frame_bits(16)[1] - fd_frame_bits(8)[1] == 64 + 16
     assert fd_frame_bits(20)[1] - fd_frame_bits(16)[1] == 32 + 8 + 4 + 1
     with pytest.raises(ValueError, match="9 data bytes"):

@@ -42,3 +42,9 @@ def test_pdo_mappings_are_the_8_byte_protected_frames():
     assert velocity == [(0x606C, 0, 32), (0x603F, 0, 16), (0x2021, 0, 8), (0x2022, 0, 8)]
     for m in (command, feedback, velocity):
         assert sum(bits for _, _, bits in m) == 64
+
+
+def test_the_dummy_the_fd_feedback_maps_for_its_reserved_bytes_is_declared():
+    # On CAN FD, TPDO1 maps 16 reserved bits to the dummy UNSIGNED16 object 0x0006 (docs/hil.md).
+    od = canopen.import_od(str(EDS), node_id=1)
+    assert 0x0006 in od and od[0x0006].data_type == 0x0006

@@ -118,6 +118,35 @@ def test_a_builder_moved_to_another_scene_of_the_same_shape_sees_the_new_one():
     a = ObservationBuilder(kin, scene)
     a.build(HOME_Q_RAD, np.zeros(6), np.zeros(3), 0)
     a.set_scene(moved)
+    a.set_scene(moved)  # twice, with no build between (a scene revisited at once)
+    ObservationBuilder(kin, scene)  # and another builder made meanwhile
     after, _ = a.build(HOME_Q_RAD, np.zeros(6), np.zeros(3), 0)
     fresh, _ = ObservationBuilder(kin, moved).build(HOME_Q_RAD, np.zeros(6), np.zeros(3), 0)
     np.testing.assert_array_equal(after, fresh)
+
+
+def test_builders_in_two_threads_do_not_mix_their_inputs():
+    # The arm's clock thread and the controller share the compiled function in in-process runs.
+    import threading
+
+    sc = default_scenario("liveline")
+    kin = Kinematics(RobotDescription(tool=sc.tool))
+    scene = SceneGeometry.from_scenario(sc)
+    builders = [ObservationBuilder(kin, scene), ObservationBuilder(kin, scene.shifted(np.full((3, 3), 0.2)))]
+    qs = [HOME_Q_RAD, HOME_Q_RAD + 0.3]
+    expected = [b.build(q, np.zeros(6), np.zeros(3), 0)[0] for b, q in zip(builders, qs)]
+    bad = []
+
+    def run(i: int) -> None:
+        for _ in range(3000):
+            got, _ = builders[i].build(qs[i], np.zeros(6), np.zeros(3), 0)
+            if not np.array_equal(got, expected[i]):
+                bad.append(i)
+                return
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not bad

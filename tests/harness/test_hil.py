@@ -64,7 +64,8 @@ def test_hil_runs_the_whole_path_and_writes_the_report(tmp_path, small_policy):
     from hotstick.core.can_frames import classic_frame_bits
 
     per_cycle = 18 * classic_frame_bits(8) + classic_frame_bits(0)
-    expected = (per_cycle / r["cycle_s"] + 7 * classic_frame_bits(1) / 0.05) / 1e6
+    heartbeats = 6 / 0.1 + 1 / 0.05  # the drives at 100 ms, the controller at 50 ms
+    expected = (per_cycle / r["cycle_s"] + heartbeats * classic_frame_bits(1)) / 1e6
     assert r["cycle_s"] == 0.01 and abs(r["bus_load"] - expected) < 0.03, (r["bus_load"], expected)
     log = (out / "bus-0.log").read_text().splitlines()
     assert log and all(line.startswith("(") for line in log)  # candump format
@@ -127,7 +128,7 @@ def test_can_fd_carries_the_cyclic_data_in_one_frame_per_drive_each_way(tmp_path
     if mode == "lockstep":
         bus = BusConfig(1_000_000, 5_000_000)
         per_cycle = 6 * bus.frame_time_s(8, True) + 6 * bus.frame_time_s(16, True) + bus.frame_time_s(0, False)
-        expected = per_cycle * hz + 7 * bus.frame_time_s(1, False) / 0.05
+        expected = per_cycle * hz + (6 / 0.1 + 1 / 0.05) * bus.frame_time_s(1, False)
         assert abs(r["bus_load"] - expected) < 0.03 and r["bus_load"] <= 0.7, (r["bus_load"], expected)
         classic = BusConfig()
         assert (18 * classic.frame_time_s(8, False) + classic.frame_time_s(0, False)) * hz > 1.0

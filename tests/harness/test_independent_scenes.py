@@ -42,6 +42,7 @@ def test_liveline_scenes_are_inside_the_envelope(seed):
     assert all(0.04 <= obstacles[f"insulator_{p}"].radius_m <= 0.08 for p in "ABC")
     pole = obstacles["pole"]
     assert pole.p0[2] == 0.0 and 0.10 <= pole.radius_m <= 0.15
+    np.testing.assert_allclose(pole.p0[:2], arm.center[:2])  # from the ground to the cross-arm's middle
     for ep in sc.episodes:
         cond = sc.conductor(ep.target_conductor)
         d = np.linalg.norm(np.cross(ep.target_xyz - cond.p0, line))
@@ -81,8 +82,15 @@ def test_starts_are_of_their_kind_and_clear(start):
             facing = HOME_Q_RAD[0] - math.pi
             assert abs((q[0] - facing + math.pi) % (2 * math.pi) - math.pi) <= math.radians(70) + 1e-9
             assert not in_ready_envelope(q)
-    # The file round-trips through the scenario format, and its starts pass the task's own checks.
-    parse_scenario(sc.to_dict())
+    # The file round-trips through the scenario format, and the task takes every start: it refuses one
+    # outside the joint range, in contact or inside a clearance before anything moves.
+    from hotstick.sim.episodes import ListedEpisodes
+    from hotstick.sim.task import make_env
+
+    env = make_env(ListedEpisodes(parse_scenario(sc.to_dict())), seed=0)
+    for _ in sc.episodes:
+        env.reset()
+        assert env.physics.data.ncon == 0  # and MuJoCo finds no contact there
 
 
 def test_a_stowed_start_is_folded_low():
