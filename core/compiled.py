@@ -18,12 +18,16 @@ import subprocess
 import tempfile
 import threading
 import warnings
+from collections import OrderedDict
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
-_loaded: dict[str, ca.Function] = {}
+LOADED_KEPT = 64
+"""Native functions kept loaded for reuse, the most recently asked for. A stream of new scenes asks
+for a new one per set of constrained rows; a function in use stays alive through its users."""
+_loaded: OrderedDict[str, ca.Function] = OrderedDict()
 
 
 def cache_dir() -> Path:
@@ -65,6 +69,7 @@ def native(fn: ca.Function) -> ca.Function:
     """`fn` compiled to a shared library (cached), or `fn` itself when that is not possible."""
     digest = hashlib.sha256(fn.serialize().encode()).hexdigest()[:24]
     if digest in _loaded:
+        _loaded.move_to_end(digest)
         return _loaded[digest]
 
     def write(folder: Path) -> Path:
@@ -79,6 +84,8 @@ def native(fn: ca.Function) -> ca.Function:
         warnings.warn(f"compiling {fn.name()} failed ({exc}); using CasADi's VM", stacklevel=2)
         ext = fn
     _loaded[digest] = ext
+    while len(_loaded) > LOADED_KEPT:
+        _loaded.popitem(last=False)  # loaded again from the cache on disk if asked for again
     return ext
 
 
