@@ -268,20 +268,24 @@ class CanMaster:
         if self._send(SYNC_COB, b""):
             self.sent_frames.append((SYNC_COB, 0, False))
 
+    def send_raw(self, cob: int, data: bytes, fd: bool = False) -> None:
+        """Put one frame with an 11-bit id on the bus as it is (an FD frame with the bit rate switched,
+        with `fd`), without this master's bookkeeping: its own frames and injected faults."""
+        if not fd:
+            self.network.send_message(cob, data)
+            return
+        msg = can.Message(arbitration_id=cob, data=data, is_extended_id=False, is_fd=True, bitrate_switch=True)
+        with self.network.send_lock:
+            self.network.bus.send(msg)
+        self.network.check()
+
     def _send(self, cob: int, data: bytes, fd: bool = False) -> bool:
-        """Send one frame (an FD frame with the bit rate switched, with `fd`); a bus that refuses it
-        (bus-off, interface down) latches `bus_off`: the controller must stop and the drives'
-        heartbeat consumers take over."""
+        """Send one frame (`send_raw`); a bus that refuses it (bus-off, interface down) latches
+        `bus_off`: the controller must stop and the drives' heartbeat consumers take over."""
         if self.bus_off:
             return False
         try:
-            if fd:
-                msg = can.Message(arbitration_id=cob, data=data, is_extended_id=False, is_fd=True, bitrate_switch=True)
-                with self.network.send_lock:
-                    self.network.bus.send(msg)
-                self.network.check()
-            else:
-                self.network.send_message(cob, data)
+            self.send_raw(cob, data, fd)
         except (can.CanError, OSError) as exc:
             self.bus_off = f"{type(exc).__name__}: {exc}"
             self.pause_heartbeat()

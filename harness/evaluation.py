@@ -85,11 +85,16 @@ def episodes_for(scenarios: str, episode: int | None = None, start: str | None =
     return FixedEpisode(scenario, episode) if episode is not None else ListedEpisodes(scenario)
 
 
+def fresh_scenes(scenarios: str, episode: int | None) -> bool:
+    """Whether the episodes come from a generator (a family or `independent:FAMILY`) with its ready
+    starts by default, rather than a file's listed episodes."""
+    return (scenarios in FAMILIES or independent_family(scenarios) is not None) and episode is None
+
+
 def episode_limit_for(scenarios: str, episode: int | None, start: str | None) -> float:
     """The simulated seconds an evaluation episode may last: its start kind's limit, or for a
     scenario file's own starts the longest its episodes need, as `hotstick hil` gives."""
-    fresh = (scenarios in FAMILIES or independent_family(scenarios) is not None) and episode is None
-    if start is None and not fresh:
+    if start is None and not fresh_scenes(scenarios, episode):
         listed = scenario_from_arg(scenarios).episodes
         return max(episode_limit_s(e) for e in ([listed[episode]] if episode is not None else listed))
     return EPISODE_S[start or "ready"]
@@ -187,8 +192,7 @@ def evaluate_policy(
         recs = episode_records(policy, source, episodes, seed, safety, limit_s, progress)
     s = summarize(recs)
     s.update({"policy": str(path), "scenarios": scenarios, "seed": seed, "algo": policy.algo, "safety": safety})
-    fresh = (scenarios in FAMILIES or independent_family(scenarios) is not None) and episode is None
-    s["start"] = start or ("ready" if fresh else "listed")
+    s["start"] = start or ("ready" if fresh_scenes(scenarios, episode) else "listed")
     s["episode_time_limit_s"] = limit_s
     s["code_version"] = code_version()
     s["actor"] = policy.actor

@@ -26,7 +26,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import can
 import numpy as np
 
 from hotstick.core.can_frames import FEEDBACK_BASE, pack_feedback, pack_feedback_fd, protect
@@ -138,11 +137,7 @@ class Injector:
                 payload = pack_feedback_fd(0x0637, 0, 0, 0) if fd else pack_feedback(0x0637, 0)
                 frame = bytearray(protect(payload, 3, cob))
                 frame[2] ^= 0x04  # one bit flipped on the wire
-                with ctl.master.network.send_lock:
-                    msg = can.Message(
-                        arbitration_id=cob, data=bytes(frame), is_extended_id=False, is_fd=fd, bitrate_switch=fd
-                    )
-                    ctl.master.network.bus.send(msg)
+                ctl.master.send_raw(cob, bytes(frame), fd)
                 time.sleep(0.005)
                 fb = ctl.master.snapshot()
             elif f.kind == "feedback_jump":
