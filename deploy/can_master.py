@@ -83,27 +83,20 @@ class CanMaster:
         consumer_timeout_ms: int = 150,
         log_path: Path | None = None,
         bus_options: dict | None = None,
-        log_tap: bool = False,
     ) -> None:
         """`bus_options`: further arguments of python-can's bus (e.g. `port` of `udp_multicast`).
-        `log_tap`: write the candump log from a second, listen-only bus object on the same channel, as a
-        bus analyser would, for buses that do not return a sender's own frames (udp_multicast); else
-        the controller's own bus returns them and logs everything. `bus`: the rates, classic CAN at
-        1 Mbit/s by default."""
+        `log_path`: the candump log of every frame, the controller's own included (the bus returns
+        them); on a bus that does not (udp_multicast) a bus analyser logs instead
+        (`harness.bus_analyser`). `bus`: the rates, classic CAN at 1 Mbit/s by default."""
         self.network = canopen.Network()
         self._logger = None
-        self._tap = self._tap_notifier = None
         self.bus = bus or BusConfig()
         options = {**self.bus.python_can_options(), **(bus_options or {})}
         if log_path is not None:
             self._logger = can.Logger(str(log_path))  # .log: candump format
-            if log_tap:
-                self._tap = can.Bus(interface=interface, channel=channel, **options)
-                self._tap_notifier = can.Notifier(self._tap, [self._logger])
-            else:
-                self.network.listeners.append(self._logger)
-        # Own frames come back to the logger too (unless tapped), so the log holds every frame.
-        echo = self._logger is not None and not log_tap
+            self.network.listeners.append(self._logger)
+        # Own frames come back to the logger too, so the log holds every frame.
+        echo = self._logger is not None
         self.network.connect(interface=interface, channel=channel, receive_own_messages=echo, **options)
         self.nodes = {i: self.network.add_node(i, str(EDS_PATH)) for i in NODE_IDS}
         feedback_len = FD_FEEDBACK_LEN if self.bus.fd else CLASSIC_FRAME_LEN
@@ -320,12 +313,9 @@ class CanMaster:
         except can.CanOperationError:
             # After bus-off the notifier's receive thread meets the dead interface; canopen re-raises
             # that at disconnect (or not, depending on which thread got there first). The fault is
-            # already on record (`bus_off`); closing must still release the logger and the tap.
+            # already on record (`bus_off`); closing must still release the logger.
             if not self.bus_off:
                 raise
-        if self._tap_notifier is not None:
-            self._tap_notifier.stop()
-            self._tap.shutdown()
         if self._logger is not None:
             self._logger.stop()
 

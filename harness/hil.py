@@ -28,6 +28,7 @@ import numpy as np
 
 from hotstick.core import cia402
 from hotstick.core.can_frames import BusConfig
+from hotstick.core.cpu_times import cpu_times, steal_fraction
 from hotstick.core.io import atomic_write_text
 from hotstick.core.scenario import Scenario
 from hotstick.deploy.can_master import CanMaster
@@ -35,6 +36,7 @@ from hotstick.deploy.controller import Controller, ControllerState
 from hotstick.deploy.onnx_policy import OnnxPolicy
 from hotstick.deploy.scheduling import realtime_priority
 from hotstick.harness.arm_process import arm_elsewhere, arm_stats
+from hotstick.harness.bus_analyser import bus_log_elsewhere
 from hotstick.harness.hil_report import markdown, write_plots
 from hotstick.harness.staged import episode_limit_s
 from hotstick.sim.can_arm import DRIVE_HEARTBEAT_MS, SimulatedArm
@@ -79,14 +81,15 @@ def run_episode(
             raise ValueError("fault plans reach into the simulated arm: run them with the arm in this process")
         with (
             arm_elsewhere(scenario, k, cycle_s, rt_priority, bus) as (where, finish),
+            bus_log_elsewhere(out / f"bus-{k}.log", where["interface"], where["channel"], bus, where["bus_options"]),
             realtime_priority(rt_priority) as scheduling,
         ):
-            with CanMaster(log_path=out / f"bus-{k}.log", log_tap=True, bus=bus, **where) as master:
+            with CanMaster(bus=bus, **where) as master:
                 ctl = Controller(scenario, ep, policy, master, cycle_s=cycle_s, mode=mode)
-                n0, t_run = len(master.sent_frames), time.perf_counter()
+                n0, t_run, cpu0 = len(master.sent_frames), time.perf_counter(), cpu_times()
                 with short_gil_slices(True):
                     ctl.run(duration_s)
-                run_wall_s = time.perf_counter() - t_run
+                run_wall_s, cpu1 = time.perf_counter() - t_run, cpu_times()
                 frames = master.sent_frames[n0:]  # the bus load of the run, not of the set-up before it
             stats = finish()
         arm_scheduling = stats.pop("arm_scheduling")
@@ -105,10 +108,10 @@ def run_episode(
                     from hotstick.harness.faults import Injector
 
                     injector = Injector(plan, arm)
-                n0, t_run = len(master.sent_frames), time.perf_counter()
+                n0, t_run, cpu0 = len(master.sent_frames), time.perf_counter(), cpu_times()
                 with short_gil_slices(mode == "realtime"):
                     ctl.run(duration_s, fault_hook=injector)
-                run_wall_s = time.perf_counter() - t_run
+                run_wall_s, cpu1 = time.perf_counter() - t_run, cpu_times()
                 if master.bus_off and mode == "lockstep":
                     # The controller can send nothing more, so no SYNC advances the physics: wait out
                     # the drives' heartbeat consumer (wall clock), then let their clock run while
@@ -164,6 +167,9 @@ def run_episode(
         "faults": [] if injector is None else injector.outcomes(),
         "arm_process": arm_process,
         "scheduling": {"controller": scheduling, "arm": arm_scheduling},
+        "run_wall_s": run_wall_s,
+        # The hypervisor's share of the CPU time while the loop ran: deadlines cannot be met through it.
+        "cpu_steal": steal_fraction(cpu0, cpu1),
     }
 
 
@@ -177,6 +183,13 @@ def _percentiles(values: list[float]) -> dict:
     if not values:
         return {}
     return {"p50": float(np.median(values)), "p90": float(np.percentile(values, 90))}
+
+
+def _weighted_steal(runs: list[dict]) -> float | None:
+    """The hypervisor's share of the CPU time over all runs' loops, weighted by their wall time."""
+    known = [(r["cpu_steal"], r["run_wall_s"]) for r in runs if r["cpu_steal"] is not None]
+    wall = sum(w for _, w in known)
+    return sum(s * w for s, w in known) / wall if known and wall > 0 else None
 
 
 def _jitter(runs: list[dict], cycle_s: float) -> dict:
@@ -253,6 +266,7 @@ def hil(
         ),
         "cycles": int(compute.size),
         "period_jitter_us": _jitter(runs, cycle_s) if mode == "realtime" else None,
+        "cpu_steal": _weighted_steal(runs),
         "late_physics_cycles": sum(r["late_physics_cycles"] for r in runs),
         # Realtime: drive cycles their own clock started because no SYNC came within the grace.
         "free_physics_cycles": sum(r["free_physics_cycles"] for r in runs),

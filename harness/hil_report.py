@@ -78,7 +78,12 @@ def markdown(report: dict, bus: BusConfig) -> str:
         f"- clearance violations {report['clearance_violations']}, collisions {report['collisions']}, "
         f"limit violations {report['limit_violations']} (physics steps)",
         f"- cycle compute p50 {report['cycle_time_us']['p50']:.0f} us, p99 {report['cycle_time_us']['p99']:.0f} us, "
-        f"max {report['cycle_time_us']['max']:.0f} us; deadline misses {report['deadline_misses']}",
+        f"max {report['cycle_time_us']['max']:.0f} us; deadline misses {report['deadline_misses']}"
+        + (
+            f" (the hypervisor took {100 * report['cpu_steal']:.0f} % of the CPU time meanwhile)"
+            if report["mode"] == "realtime" and report.get("cpu_steal") is not None
+            else ""
+        ),
         f"- bus load {100 * load:.1f} % of {bus_label(bus)} (worst-case stuffing)",
         "- stops: "
         + (

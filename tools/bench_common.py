@@ -1,9 +1,10 @@
 """What every bench reports beside its figures: how busy the machine was, and its JSON file.
 
 A bench's figures mean little without the load they were taken under. Each bench opens a
-`MachineWatch` around its timed work; it records the load averages at the start and the end and
-the CPU time other processes used meanwhile (from /proc/stat, less this process's own), and calls
-the machine idle when the others used under a tenth of a core.
+`MachineWatch` around its timed work; it records the load averages at the start and the end, the
+CPU time other processes used meanwhile (from /proc/stat, less this process's own) and the share the
+hypervisor stole, and calls the machine idle when the others used under a tenth of a core and under
+5 % was stolen.
 """
 
 from __future__ import annotations
@@ -16,19 +17,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from hotstick.core.cpu_times import CpuTimes, cpu_times, steal_fraction
+
 IDLE_OTHERS_CORES = 0.1
-"""The machine counts as idle while other processes use less than this many cores on average."""
-
-
-def _busy_seconds() -> float | None:
-    """All CPUs' non-idle time since boot, in seconds (None where /proc/stat is missing)."""
-    try:
-        fields = Path("/proc/stat").read_text().splitlines()[0].split()[1:]
-    except OSError:
-        return None
-    ticks = [int(x) for x in fields]
-    idle = ticks[3] + (ticks[4] if len(ticks) > 4 else 0)  # idle + iowait
-    return (sum(ticks[:8]) - idle) / os.sysconf("SC_CLK_TCK")
+"""The machine counts as idle while other processes use less than this many cores on average..."""
+IDLE_STEAL = 0.05
+"""... and the hypervisor steals less than this share of the CPU time (`core.cpu_times`)."""
 
 
 def _load() -> list[float]:
@@ -46,30 +40,36 @@ class MachineWatch:
     load_end: list[float] = field(default_factory=list)
     others_cores: float | None = None
     """Average cores used by other processes while the bench ran."""
+    steal: float | None = None
+    """Share of the CPU time the hypervisor took meanwhile."""
     _t0: float = 0.0
-    _busy0: float | None = None
+    _cpu0: CpuTimes | None = None
     _own0: float = 0.0
 
     def __enter__(self) -> MachineWatch:
         self.load_start = _load()
-        self._t0, self._busy0, self._own0 = time.perf_counter(), _busy_seconds(), time.process_time()
+        self._t0, self._cpu0, self._own0 = time.perf_counter(), cpu_times(), time.process_time()
         return self
 
     def __exit__(self, *exc: object) -> None:
         wall = time.perf_counter() - self._t0
-        busy1, own = _busy_seconds(), time.process_time() - self._own0
+        cpu1, own = cpu_times(), time.process_time() - self._own0
         self.load_end = _load()
-        if self._busy0 is not None and busy1 is not None and wall > 0:
-            self.others_cores = max(0.0, (busy1 - self._busy0 - own) / wall)
+        if self._cpu0 is not None and cpu1 is not None and wall > 0:
+            self.others_cores = max(0.0, (cpu1.busy_s - self._cpu0.busy_s - own) / wall)
+            self.steal = steal_fraction(self._cpu0, cpu1)
 
     @property
     def idle(self) -> bool | None:
-        return None if self.others_cores is None else self.others_cores < IDLE_OTHERS_CORES
+        if self.others_cores is None:
+            return None
+        return self.others_cores < IDLE_OTHERS_CORES and (self.steal or 0.0) < IDLE_STEAL
 
     def summary(self) -> dict[str, Any]:
         return {
             "idle": self.idle,
             "others_cores": None if self.others_cores is None else round(self.others_cores, 2),
+            "cpu_steal": None if self.steal is None else round(self.steal, 3),
             "load_average_start": self.load_start,
             "load_average_end": self.load_end,
             "cpus": os.cpu_count(),
@@ -82,6 +82,8 @@ class MachineWatch:
             state = "machine load unknown"
         else:
             state = f"{'idle' if self.idle else 'busy'} machine: other processes used {self.others_cores:.2f} cores"
+            if self.steal is not None:
+                state += f", the hypervisor stole {100 * self.steal:.0f} % of the CPU time"
         return f"{state}; load average {self.load_start[:1]} at the start, {self.load_end[:1]} at the end"
 
 

@@ -97,6 +97,9 @@ def test_realtime_mode_runs_on_the_wall_clock(tmp_path, small_policy, arm_proces
     assert np.all(np.diff(tel["wall_s"]) > 0)  # one cycle start per period, in order
     assert set(r["period_jitter_us"]) == {"p50", "p99", "max"}
     assert r["deadline_misses"] == r["per_episode"][0]["overruns"]
+    # What the hypervisor took while the loop ran is on record beside the misses it causes.
+    assert r["cpu_steal"] is None or 0.0 <= r["cpu_steal"] <= 1.0
+    assert r["cpu_steal"] == pytest.approx(r["per_episode"][0]["cpu_steal"])
     # Both sides asked for SCHED_FIFO (the default --rt-priority); what they got is on record.
     assert set(r["scheduling"]) == {"controller", "arm"}
     assert all(v.startswith(("SCHED_FIFO 50", "SCHED_OTHER (")) for v in r["scheduling"].values())

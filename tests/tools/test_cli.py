@@ -134,6 +134,7 @@ def test_bench_all_runs_every_bench_and_writes_the_named_keys(tmp_path, capsys):
             assert doc[name], (bench, name)
         m = doc["machine"]
         assert isinstance(m["idle"], bool) and len(m["load_average_start"]) == len(m["load_average_end"]) == 3
+        assert 0.0 <= m["cpu_steal"] <= 1.0  # what the hypervisor took, beside what other processes used
 
 
 def test_generate_and_eval_take_a_start_kind(tmp_path, capsys):
