@@ -166,6 +166,10 @@ class ClearanceRows:
             if j < N_ARM or kinematics.tool_params[0] > 0:
                 d_min[N_CAPS * h + N_CAPS + k] = own
         self.d_min = d_min
+        self.target_row = (
+            (N_CAPS - 1) * h + target_conductor if 0 <= target_conductor < nc and kinematics.tool_params[0] > 0 else -1
+        )
+        """The tool's row to its target conductor (-1 without a target or a tool)."""
         self.active = d_min > NO_LIMIT / 2
         self.names = RowNames(tuple(names))
         self.is_conductor_row = np.zeros(self.n_rows, bool)

@@ -118,6 +118,14 @@ class SafetyConfig:
     """W: deviations on the big joints cost more than on the wrists."""
 
 
+MID_STOP_FRACTIONS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+"""Where along a stop (fractions of its joint-space displacement) the rows that must hold over the whole
+stop are looked at, besides its end; the closest of these is kept (see `_cycle_function`)."""
+WHOLE_STOP_CLEAR_M = 0.01
+"""... while the row is this far beyond its requirement: closer, the tool touches its line and may
+slide along it."""
+
+
 class FilterStatus(IntEnum):
     PASS = 0
     """Solved; the command is the nominal one limited to one cycle of acceleration (within 1e-3 rad/s)."""
@@ -227,11 +235,14 @@ class _Solver:
         return res.info.status_val, res.info.status, res.x, res.info.iter
 
 
-def _cycle_function(kin: Kinematics, n_hazards: int, n_active: int, active: np.ndarray, cfg: SafetyConfig):
+def _cycle_function(
+    kin: Kinematics, n_hazards: int, n_active: int, active: np.ndarray, cfg: SafetyConfig, whole_stop: np.ndarray
+):
     """Everything the QP needs from (q, v_prev, v_nom, tool, hazards, d_min) in one compiled call: the
     active rows, normalized, with their barrier bounds in the QP's variables, the joint box, the cost
     vector, and for each row whether any velocity in the box could violate it (numpy on this machine
-    costs ~2 us an operation; this graph replaces ~80 of them)."""
+    costs ~2 us an operation; this graph replaces ~80 of them). `whole_stop`: positions in `active`
+    of the rows whose stop barrier is also kept part-way along the stop (`MID_STOP_FRACTIONS`)."""
     arm = kin.symbolic
     hazards = ca.SX.sym("hazards", n_hazards, 7)
     d_min = ca.SX.sym("d_min", n_active)
@@ -274,9 +285,42 @@ def _cycle_function(kin: Kinematics, n_hazards: int, n_active: int, active: np.n
     crossing = (d_ahead < d_min) * (d_stop >= d_min) + (d_ahead < d_hard) * (d_ahead < d_stop)
     losing = ca.sum1(crossing) if n_active else ca.DM(0)
     g_stop = jac_stop @ ca.diag(stop_gain)
-    g = ca.vertcat(jac, g_stop)
-    b = ca.vertcat(-cfg.barrier_rate_per_s * slack, d_min - d_stop + g_stop @ v_prev)
-    inside = ca.vertcat(slack, d_stop - d_min) < 0
+    # Where the stop comes closest, for the rows in `whole_stop` (the tool against its own conductor): a
+    # stop over a curved path can pass through a row and out again, so its end keeps the row while the
+    # middle does not. For the tool at its line that middle is contact: the line holds the tool, the
+    # arm lags its setpoints and the layer brakes on the tracking error (the tool swung at 0.65 m/s
+    # into its line where the stop from each cycle dipped 10-28 mm into it and ended outside). The
+    # stop's point at a fraction f of its joint-space displacement, q + f S(v), stands for the path;
+    # of `MID_STOP_FRACTIONS` the closest is kept, one row (rows at every fraction, nearly parallel,
+    # slowed the QP to its iteration limit).
+    g_mid, b_mid, s_mid = [], [], []
+    if len(whole_stop):
+        sel = [int(active[m]) for m in whole_stop]
+        at_sel = ca.Function(
+            "rows_sel",
+            [arm.q, arm.tool, hazards],
+            [ca.vertcat(*[rows[i] for i in sel]), ca.horzcat(*[grads[i] for i in sel]).T],
+        )
+        d_min_sel = ca.vertcat(*[d_min[int(m)] for m in whole_stop])
+        d_low, g_low = None, None
+        for f in MID_STOP_FRACTIONS:
+            d_f, jac_f = at_sel(arm.q + f * stop_disp, arm.tool, hazards)
+            g_f = jac_f @ ca.diag(f * stop_gain)
+            if d_low is None:
+                d_low, g_low = d_f, g_f
+            else:
+                closer = d_f < d_low
+                d_low = ca.if_else(closer, d_f, d_low)
+                g_low = ca.if_else(ca.repmat(closer, 1, N_JOINTS), g_f, g_low)
+        # Only while the tool is still clear of its line: touching it, the tool may slide along it,
+        # and the stop of a sliding tool dips into the line by its curvature alone.
+        clear = ca.vertcat(*[d[int(m)] for m in whole_stop]) - d_min_sel > WHOLE_STOP_CLEAR_M
+        g_mid.append(g_low)
+        b_mid.append(ca.if_else(clear, d_min_sel - d_low + g_low @ v_prev, -1e3))
+        s_mid.append(ca.if_else(clear, d_low - d_min_sel, 1.0))
+    g = ca.vertcat(jac, g_stop, *g_mid)
+    b = ca.vertcat(-cfg.barrier_rate_per_s * slack, d_min - d_stop + g_stop @ v_prev, *b_mid)
+    inside = ca.vertcat(slack, d_stop - d_min, *s_mid) < 0
     # Never demand more of a row than one cycle of braking gives it: where a barrier asks for a
     # faster retreat (inside the margin, or approaching faster than it allows after a gradient
     # turned), the row must do at least as well as braking would. Braking toward rest then
@@ -342,8 +386,9 @@ def _cycle_function(kin: Kinematics, n_hazards: int, n_active: int, active: np.n
     inputs = ca.vertcat(arm.q, v_prev, v_nom, dq, ddq)
     check = ca.sum1(inputs) + ca.sum1(slack) + ca.sum1(ca.vec(rows_u))
     flags = ca.vertcat(uncorrectable, ca.sum1(lo > hi + 1e-12), check, losing)
+    layout = hashlib.sha1(active.tobytes() + whole_stop.tobytes()).hexdigest()[:8]
     return ca.Function(
-        f"hs_safety_cycle_{n_hazards}h_{n_active}r_{hashlib.sha1(active.tobytes()).hexdigest()[:8]}",
+        f"hs_safety_cycle_{n_hazards}h_{n_active}r_{layout}",
         [arm.q, v_prev, v_nom, dq, ddq, arm.tool, ca.reshape(hazards.T, -1, 1), d_min, d_hard],
         [
             ca.densify(slack),
@@ -404,7 +449,9 @@ class SafetyFilter:
         self.rows = filter_rows(kinematics, scene, position_uncertainty_m, target_conductor, cfg)
         self._act = np.flatnonzero(self.rows.active)
         h = scene.n_conductors + len(scene.obstacle_names)
-        self._cycle = CompiledFunction(_cycle_function(kinematics, h, len(self._act), self._act, cfg))
+        target_row = self.rows.target_row
+        whole_stop = np.flatnonzero(self._act == target_row).astype(np.int64)
+        self._cycle = CompiledFunction(_cycle_function(kinematics, h, len(self._act), self._act, cfg, whole_stop))
         table = np.concatenate([scene.hazard_segments_m.reshape(-1, 6), scene.hazard_radii_m[:, None]], axis=1)
         self._cycle.bind(5, kinematics.tool_params)
         self._cycle.bind(6, table.ravel())
@@ -419,7 +466,11 @@ class SafetyFilter:
         self._cycle.bind(8, watched.d_min[self._act] + cfg.stop_lookahead_buffer_m)
         self._cond = self.rows.is_conductor_row[self._act]
         self._names = [self.rows.names[int(i)] for i in self._act]
-        self._row_names = [*self._names, *(f"{n} (stop)" for n in self._names)]
+        self._row_names = [
+            *self._names,
+            *(f"{n} (stop)" for n in self._names),
+            *(f"{self._names[int(m)]} (stop, closest)" for m in whole_stop),
+        ]
         n = cfg.max_rows
         self.n_constraints = n
         w = np.asarray(cfg.joint_weights, float)
@@ -608,4 +659,13 @@ class SafetyFilter:
         return FilterResult(status, v, change, slack, cslack, active, "", time.perf_counter() - t0)
 
 
-__all__ = ["NO_LIMIT", "FilterResult", "FilterStatus", "SafetyConfig", "SafetyFilter", "stop_speed"]
+__all__ = [
+    "MID_STOP_FRACTIONS",
+    "NO_LIMIT",
+    "WHOLE_STOP_CLEAR_M",
+    "FilterResult",
+    "FilterStatus",
+    "SafetyConfig",
+    "SafetyFilter",
+    "stop_speed",
+]
