@@ -27,20 +27,18 @@ DRAIN_LIMIT_S = 1.0
 
 
 class _LastFrame(can.Listener):
-    """When the last frame arrived, and how many did."""
+    """When the last frame arrived."""
 
     def __init__(self) -> None:
         self.at = time.monotonic()
-        self.frames = 0
 
     def on_message_received(self, msg: can.Message) -> None:
         self.at = time.monotonic()
-        self.frames += 1
 
 
 def _analyser_process(conn, parent_pid: int, path: str, bus_kwargs: dict) -> None:
-    """Listen on the bus and log every frame until told to stop (or the parent is gone); then report
-    how many frames were logged, or why not."""
+    """Listen on the bus and log every frame until told to stop (or the parent is gone), then drain;
+    says "ready" once listening, or why not."""
     from hotstick.harness.backend import die_with_parent
 
     die_with_parent(parent_pid)
@@ -63,15 +61,13 @@ def _analyser_process(conn, parent_pid: int, path: str, bus_kwargs: dict) -> Non
         notifier.stop()
         logger.stop()
         bus.shutdown()
-    with contextlib.suppress(OSError, EOFError):
-        conn.send({"frames": last.frames})
 
 
 @contextlib.contextmanager
-def bus_log_elsewhere(path: Path, interface: str, channel: str, bus: BusConfig, bus_options: dict) -> Iterator[dict]:
+def bus_log_elsewhere(path: Path, interface: str, channel: str, bus: BusConfig, bus_options: dict) -> Iterator[None]:
     """Log the bus `interface`/`channel` to `path` (candump format) from a process of its own, from
-    before the block starts to after its last frame. Yields a dict that holds `frames`, how many were
-    logged, once the block is over. RuntimeError when the analyser cannot join the bus."""
+    before the block starts to after its last frame (the log is closed when the block ends).
+    RuntimeError when the analyser cannot join the bus."""
     import multiprocessing
 
     ctx = multiprocessing.get_context("spawn")
@@ -79,21 +75,15 @@ def bus_log_elsewhere(path: Path, interface: str, channel: str, bus: BusConfig, 
     kwargs = {"interface": interface, "channel": channel, **bus.python_can_options(), **bus_options}
     proc = ctx.Process(target=_analyser_process, args=(theirs, os.getpid(), str(path), kwargs), daemon=True)
     proc.start()
-    result: dict = {}
     try:
         msg = ours.recv() if ours.poll(60) else "no answer in 60 s"
         if msg != "ready":
             raise RuntimeError(f"the bus analyser's process did not start: {msg}")
-        yield result
+        yield
     finally:
         with contextlib.suppress(OSError):
             ours.send("stop")
-        if ours.poll(DRAIN_LIMIT_S + 10):
-            with contextlib.suppress(EOFError):
-                got = ours.recv()
-                if isinstance(got, dict):
-                    result.update(got)
-        proc.join(timeout=10)
+        proc.join(timeout=DRAIN_LIMIT_S + 10)
         if proc.is_alive():
             proc.kill()
 
