@@ -379,13 +379,15 @@ class SimulatedArm:
         with self._lock:
             for d in self.drives:
                 d.latch(float(self.physics.data.qpos[d.joint]))
-            self.step()
             if self.mode == "realtime":
-                self._last_step_s, self._free_running = time.perf_counter(), False
+                # Counted before the step sends its feedback, so a master that has the feedback sees the count.
                 if self.synced_cycles:
                     self.free_cycles += self._gap_cycles
                 self._gap_cycles = 0
                 self.synced_cycles += 1
+            self.step()
+            if self.mode == "realtime":
+                self._last_step_s, self._free_running = time.perf_counter(), False
 
     # -- one cycle -------------------------------------------------------------------------------
     def step(self) -> None:

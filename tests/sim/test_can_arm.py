@@ -202,11 +202,12 @@ def test_realtime_drives_run_one_cycle_per_sync_and_their_own_clock_without_it(r
             assert arm.synced_cycles - s0 == 60 and arm.cycles - c0 >= 60
             assert abs(counts_to_rad(fb[6][1] - target)) < 0.01
             # A command no SYNC follows: the drives' clock goes on, holding the last latched target.
-            before, free, held = arm.cycles, arm.free_cycles, float(arm.physics.data.qpos[5])
+            before, free = arm.cycles, arm.free_cycles
             master.command(6, cia402.ENABLE_OPERATION, target + rad_to_counts(0.2))
             time.sleep(8 * period)  # the controller falls silent: no SYNC
             assert arm.cycles > before
-            assert abs(float(arm.physics.data.qpos[5]) - held) < 1e-3
+            # Settled on the last latched target (the ramp's lag is gone), not moving to the new one.
+            assert abs(float(arm.physics.data.qpos[5]) - counts_to_rad(target)) < 2e-3
             fb = master.cycle({})
             assert counts_to_rad(fb[6][1] - target) > 0.01  # the SYNC latched it
             # The silent cycles are counted as free once the SYNC stream resumes (not the SYNC's own).
