@@ -40,12 +40,13 @@ def _compiler() -> str | None:
     return shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc") or shutil.which("clang")
 
 
-def shared_library(name: str, write_source, key: str) -> Path | None:
+def shared_library(name: str, write_source, key: str, flags: tuple[str, ...] = ()) -> Path | None:
     """Build (once per machine) a shared library from C source; None without a working compiler.
 
     `write_source(folder) -> Path` writes the C file into a scratch folder; `key` identifies its
-    content (a hash), so a changed source builds a new library. The library is renamed into the
-    cache atomically: a concurrent process sees either none or a complete one.
+    content and `flags` (extra compiler flags) together (a hash), so a changed source builds a new
+    library. The library is renamed into the cache atomically: a concurrent process sees either none
+    or a complete one.
     """
     cc = _compiler()
     if cc is None:
@@ -58,9 +59,8 @@ def shared_library(name: str, write_source, key: str) -> Path | None:
     with tempfile.TemporaryDirectory(dir=folder) as tmp:
         src = write_source(Path(tmp))
         out = Path(tmp) / so.name
-        subprocess.run(
-            [cc, "-O2", "-shared", "-fPIC", "-o", str(out), str(src)], check=True, capture_output=True, timeout=300
-        )
+        cmd = [cc, "-O2", *flags, "-shared", "-fPIC", "-o", str(out), str(src)]
+        subprocess.run(cmd, check=True, capture_output=True, timeout=300)
         os.replace(out, so)
     return so
 
@@ -110,6 +110,13 @@ class CompiledFunction:
         self.lock = threading.Lock()
         """Held by callers that share this function across threads around `bind` and `call_free`
         (the buffers are shared: another thread's inputs could land between a copy and the call)."""
+
+    def twin(self) -> CompiledFunction:
+        """The same compiled function with buffers (and a lock) of its own: an owner binds its inputs
+        once and keeps them, whoever else evaluates the function."""
+        other = CompiledFunction(self.fn, compile_native=False)
+        other.is_native = self.is_native
+        return other
 
     def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
         with self.lock:

@@ -223,6 +223,7 @@ class ObservationBuilder:
         if kinematics.n_capsules != N_CAPS:
             raise ValueError(f"observation expects {N_CAPS} capsules, kinematics has {kinematics.n_capsules}")
         self.kin = kinematics
+        self._key: tuple | None = None
         self.set_scene(scene)
 
     def set_scene(self, scene: SceneGeometry) -> None:
@@ -232,10 +233,11 @@ class ObservationBuilder:
         key = (self.kin.robot.capsules, nc, no)
         if key not in self._cache:
             self._cache[key] = CompiledFunction(_build_function(self.kin.symbolic, nc, no))
-        self._fn = self._cache[key]
-        owner = getattr(self._fn, "owner", None)
-        if owner is not None and owner[0] is self:
-            self._fn.owner = None  # bound to this builder's previous scene: bind the new one on the next build
+        if self._key != key:
+            # Buffers of this builder's own: its scene stays bound while other builders of the same
+            # shape (the task's true scene beside its surveyed one) evaluate the same function.
+            self._fn, self._key = self._cache[key].twin(), key
+        self._bound_target: int | None = None  # the new scene's inputs are bound on the next build
         table = np.concatenate([scene.hazard_segments_m.reshape(-1, 6), scene.hazard_radii_m[:, None]], axis=1)
         self._hazards = table.ravel()
         self._clearance = np.array([scene.clearance_m])
@@ -245,14 +247,12 @@ class ObservationBuilder:
             self._tool_skip[j] = np.eye(nc)[j]
 
     def _bind(self, target_conductor: int) -> None:
-        # The compiled function is shared by builders of the same scene shape: bind this scene's
-        # inputs whenever another builder may have bound its own since.
         fn = self._fn
         fn.bind(1, self.kin.tool_params)
         fn.bind(4, self._hazards)
         fn.bind(5, self._tool_skip[target_conductor])
         fn.bind(6, self._clearance)
-        fn.owner = (self, target_conductor)
+        self._bound_target = target_conductor
 
     def build(
         self,
@@ -268,8 +268,8 @@ class ObservationBuilder:
         `last_command_rad_s` is the setpoint velocity most recently sent to the drives and
         `setpoint_accel_rad_s2` that setpoint's acceleration (zeros at rest, and the acceleration zero
         without jerk limiting): with a command in flight, (q, dq) alone do not say where the arm is going."""
-        with self._fn.lock:  # shared by builders of this scene shape, in any thread (the arm's clock too)
-            if getattr(self._fn, "owner", None) != (self, target_conductor):
+        with self._fn.lock:  # a builder may be used from more than one thread (the arm's clock too)
+            if self._bound_target != target_conductor:
                 self._bind(target_conductor)
             geo, margin, o_dist, tip, ground = self._fn.call_free(_FREE, q, dq, target_xyz)
         obs = np.empty(LAYOUT.size)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import IntEnum
+from itertools import chain
 
 import numpy as np
 import ruckig
@@ -103,8 +104,10 @@ class JerkLimitedSmoother:
             res = None
         if res not in (ruckig.Result.Working, ruckig.Result.Finished):
             return SmoothStatus.ERROR, none, none
-        samples = [traj.at_time((k + 1) * self.cycle_s) for k in range(n)]
-        q = np.array([p for p, _, _ in samples])
-        dq = np.array([v for _, v, _ in samples])
+        at = traj.at_time
+        samples = [at((k + 1) * self.cycle_s) for k in range(n)]
+        # Flattened first: numpy converts one flat iterable of floats far faster than nested lists.
+        q = np.fromiter(chain.from_iterable([p for p, _, _ in samples]), float, n * N_JOINTS).reshape(n, N_JOINTS)
+        dq = np.fromiter(chain.from_iterable([v for _, v, _ in samples]), float, n * N_JOINTS).reshape(n, N_JOINTS)
         self.state = Setpoint(q[-1].copy(), dq[-1].copy(), np.array(samples[-1][2]))
         return SmoothStatus.OK, q, dq

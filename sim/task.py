@@ -25,14 +25,13 @@ from dm_env import specs
 
 from hotstick.core.kinematics import Kinematics
 from hotstick.core.observation import LAYOUT, N_ARM, NO_HAZARD_M, Clearances, ObservationBuilder
-from hotstick.core.robot import DDQ_MAX_RAD_S2, DQ_MAX_RAD_S, DRIVE_POSITION_GAIN_PER_S, N_JOINTS, RobotDescription
+from hotstick.core.robot import DDQ_MAX_RAD_S2, DQ_MAX_RAD_S, N_JOINTS, RobotDescription
 from hotstick.core.scenario import Episode, Scenario
 from hotstick.core.scene import SceneGeometry
 from hotstick.core.smoothing import JerkLimitedSmoother, SmoothStatus
+from hotstick.sim.drive_plan import DrivePlan
 from hotstick.sim.episodes import EpisodeSource
 from hotstick.sim.mjcf import build_mjcf
-
-_NEG_DQ_MAX_RAD_S = -DQ_MAX_RAD_S
 
 
 class Outcome(IntEnum):
@@ -145,6 +144,7 @@ class LiveLineReach(base.Task):
         self._robot: RobotDescription | None = None
         self._kin: Kinematics | None = None
         self._builder: ObservationBuilder | None = None
+        self._plan: DrivePlan | None = None
         self.outcome = Outcome.RUNNING
         self.hit: tuple[str, str] | None = None
         """What ended a collision episode: (robot part, what it touched, or "MAD" for the clearance)."""
@@ -315,9 +315,10 @@ class LiveLineReach(base.Task):
             status, q_plan, dq_plan = self._smoother.steps_toward(applied, n)
             if status != SmoothStatus.OK:  # cannot happen with a finite command; hold still if it does
                 q_plan, dq_plan = np.repeat(self._smoother.state.q_rad[None], n, axis=0), np.zeros((n, N_JOINTS))
-            self._plan_feed = dq_plan + DRIVE_POSITION_GAIN_PER_S * q_plan  # the position loop's fixed part
-            self._plan_k = 0
-            physics.before_substep = self._follow_setpoint
+            if self._plan is None or self._plan.tip_site != self._tip_site:
+                self._plan = DrivePlan(self._tip_site, self.config.success_tolerance_m)
+            self._plan.start(q_plan, dq_plan, self.episode.target_xyz)
+            physics.before_substep = self._plan
             return
         if self.config.acceleration_limited:
             step = DDQ_MAX_RAD_S2 * self.config.control_timestep_s
@@ -328,18 +329,6 @@ class LiveLineReach(base.Task):
         # setpoint velocity): with the acceleration limit that command is part of the state, and the
         # policy's own last output is not what the arm does.
         self._last_command = applied.copy()
-
-    def _follow_setpoint(self, physics: mujoco.Physics) -> None:
-        """Before each physics step: the drives' position loop on the next jerk-limited setpoint
-        (what the controller and the simulated drives do every cycle)."""
-        self._watch_tip(physics)
-        k = min(self._plan_k, len(self._plan_feed) - 1)
-        self._plan_k += 1
-        d = physics.data.ptr  # raw MjData and two ufuncs: this runs 25 times a control step, and
-        # dm_control's named access and np.clip's wrapper cost more than the arithmetic
-        # velocity input = setpoint velocity + gain x (setpoint - measured position), clipped
-        v = self._plan_feed[k] - DRIVE_POSITION_GAIN_PER_S * d.qpos[:N_JOINTS]
-        np.minimum(np.maximum(v, _NEG_DQ_MAX_RAD_S, out=v), DQ_MAX_RAD_S, out=d.ctrl)
 
     def _watch_tip(self, physics: mujoco.Physics) -> None:
         """Before each physics step: has the tool tip been within the success tolerance? The controller
@@ -352,6 +341,7 @@ class LiveLineReach(base.Task):
     def after_step(self, physics: mujoco.Physics) -> None:
         physics.before_substep = None
         if self.config.jerk_limited:
+            self._reached |= self._plan.reached
             self.set_command_state(self._smoother.state.dq_rad_s, self._smoother.state.ddq_rad_s2)
         self._evaluate(physics)
 
@@ -471,14 +461,20 @@ class CommandedPhysics(mujoco.Physics):
     control step and then steps the physics n times; a controller updates it every cycle."""
 
     before_substep = None
-    """Called with the physics before each step, when set."""
+    """Called with the physics before each step, when set. A `DrivePlan` with its compiled kernel runs
+    a whole control step's physics steps in one call."""
 
     def step(self, nstep: int = 1) -> None:
         if self.before_substep is None:
             super().step(nstep)
             return
         model, data = self.model.ptr, self.data.ptr
-        if not self.legacy_step or model.opt.integrator == raw_mujoco.mjtIntegrator.mjINT_RK4:
+        legacy = self.legacy_step and model.opt.integrator != raw_mujoco.mjtIntegrator.mjINT_RK4
+        if legacy and isinstance(self.before_substep, DrivePlan) and self.before_substep.uses_kernel:
+            with self.check_invalid_state():
+                self.before_substep.follow(self, nstep)  # the same steps as below, in one C call
+            return
+        if not legacy:
             for _ in range(nstep):
                 self.before_substep(self)
                 super().step(1)

@@ -90,7 +90,13 @@ ALLOWED = {
         "ray",
     },
 }
-PRIVATE_ACCESS_ALLOWED = {"os._exit", "torch._foreach_mul_", "torch._foreach_add_"}
+PRIVATE_ACCESS_ALLOWED = {
+    "os._exit",
+    "torch._foreach_mul_",
+    "torch._foreach_add_",
+    "model._address",  # mujoco's MjModel and MjData: the raw struct pointers, for sim/drive_plan.py's C loop
+    "data._address",
+}
 """Private names of the standard library and third parties the project calls on purpose."""
 
 

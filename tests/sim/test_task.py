@@ -5,6 +5,7 @@ import pytest
 
 from hotstick.core.observation import LAYOUT, SLICES
 from hotstick.core.robot import HOME_Q_RAD
+from hotstick.sim.drive_plan import DrivePlan
 from hotstick.sim.episodes import FixedEpisode, ListedEpisodes, RandomTargets, default_scenario, episode_source
 from hotstick.sim.scripted import ScriptedReach
 from hotstick.sim.task import NO_RANDOMIZATION, Outcome, TaskConfig, make_env
@@ -271,7 +272,7 @@ def test_random_targets_in_a_fixed_scene():
 
 
 @pytest.mark.parametrize("jerk_limited", [True, False])
-def test_a_tip_passing_through_the_target_between_control_steps_reaches_it(jerk_limited):
+def test_a_tip_passing_through_the_target_between_control_steps_reaches_it(jerk_limited, monkeypatch):
     # The controller checks the target every cycle; the task checks it every physics step. A target
     # put on the tip's path mid-way through a fast control step, farther than the tolerance from where
     # the tip is at every control step's end, is reached.
@@ -280,12 +281,25 @@ def test_a_tip_passing_through_the_target_between_control_steps_reaches_it(jerk_
     env = make_env(FixedEpisode(default_scenario("paper"), 0), cfg, seed=0)
     env.reset()
     task, path = env.task, []
-    watch = task._watch_tip
-    task._watch_tip = lambda physics: (path.append(physics.data.site_xpos[task._tip_site].copy()), watch(physics))
+    if jerk_limited:
+        # The path from the drive plan's Python hook, one call per physics step; the second run
+        # below takes the compiled loop, which gives the same bits (tests/sim/test_drive_plan.py).
+        hook = DrivePlan.__call__
+
+        def recording(plan, ph):
+            path.append(ph.data.site_xpos[task._tip_site].copy())
+            hook(plan, ph)
+
+        monkeypatch.setattr(DrivePlan, "uses_kernel", property(lambda plan: False))
+        monkeypatch.setattr(DrivePlan, "__call__", recording)
+    else:
+        watch = task._watch_tip
+        task._watch_tip = lambda ph: (path.append(ph.data.site_xpos[task._tip_site].copy()), watch(ph))
     ends = []
     for _ in range(10):
         assert env.step(action).observation["outcome"] == Outcome.RUNNING
         ends.append(env.physics.named.data.site_xpos["tip"].copy())
+    monkeypatch.undo()
     n = len(path) // 10
     mid = path[-n // 2]  # half-way through the last control step
     assert min(np.linalg.norm(e - mid) for e in ends) > 0.03  # no control step ends near it
