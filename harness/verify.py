@@ -475,6 +475,7 @@ def code_fingerprint(entries: tuple[str, ...] = _VERIFIED_CODE) -> str:
     h = hashlib.sha256()
     for entry in entries:
         path = root / entry
-        for f in sorted(path.rglob("*.py")) if path.is_dir() else [path]:
+        sources = sorted(f for f in path.rglob("*") if f.suffix in (".py", ".c")) if path.is_dir() else [path]
+        for f in sources:  # the C kernels too: they compute what the Python around them reports
             h.update(str(f.relative_to(root)).encode() + b"\0" + f.read_bytes())
     return h.hexdigest()
