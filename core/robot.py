@@ -178,27 +178,33 @@ HOME_Q_RAD = np.array([np.pi, -np.pi / 2, np.pi / 2, -np.pi / 2, np.pi / 2, 0.0]
 READY_SPREAD_RAD = np.array([0.35, 0.25, 0.3, 0.4, 0.4, 0.5])
 """Half-widths of the `ready` start envelope about `HOME_Q_RAD`, per joint: the starts every shipped
 policy was trained from."""
-FOLDING_JOINTS = (2, 4)
-"""The elbow and wrist 2: they cannot turn through an odd multiple of pi with the arm clear of itself
-(the forearm folds onto the upper arm, wrist 3 onto the forearm)."""
+FOLD_RAD = {1: np.pi / 2, 2: np.pi, 3: np.pi / 2, 4: np.pi}
+"""Per folding joint, the angle (and its copies 2 pi apart) it cannot turn through with the arm clear
+of the ground and of itself by the safety filter's distances (40 mm between the arm's own links,
+`safety.filter.SafetyConfig.self_margin_m`), whatever the other joints do: the shoulder at pi/2 (the
+upper arm points down into the ground plane the base stands on), the elbow at pi (the forearm folds
+onto the upper arm), wrist 1 at pi/2 (wrist 3 folds back onto the forearm whatever wrist 2 does, 21 mm
+apart at best) and wrist 2 at pi (wrist 3 onto the forearm)."""
+FOLDING_JOINTS = tuple(FOLD_RAD)
+"""The shoulder, the elbow, wrist 1 and wrist 2."""
 
 
-def fold_sector(q_rad):
-    """Which stretch between two odd multiples of pi an angle lies in."""
-    return np.floor((np.asarray(q_rad) + np.pi) / (2 * np.pi))
+def fold_sector(q_rad, joint: int):
+    """Which stretch between two of `joint`'s folds (`FOLD_RAD`) an angle lies in."""
+    return np.floor((np.asarray(q_rad) - FOLD_RAD[joint]) / (2 * np.pi))
 
 
 def wound_past_a_fold(q_rad: np.ndarray) -> str | None:
     """Why no pose of the ready envelope can be reached from `q_rad` by any collision-free motion, or
-    None: the elbow or wrist 2 lies between two odd multiples of pi that hold no copy of the ready
-    pose inside the joint range (the nearest copy lies beyond a fold, the farther beyond a limit). The
-    collision-free joint space falls apart into pieces at the folds; this names the pieces that hold
-    no ready pose."""
+    None: the shoulder, elbow, wrist 1 or wrist 2 lies between two of its folds (`FOLD_RAD`) that hold
+    no copy of the ready pose inside the joint range (the nearest copy lies beyond a fold, the farther
+    beyond a limit). The collision-free joint space falls apart into pieces at the folds; this names
+    the pieces that hold no ready pose."""
     q = np.asarray(q_rad, float)
     for j in FOLDING_JOINTS:
         copies = HOME_Q_RAD[j] + 2 * np.pi * np.arange(-2, 3)
         lo, hi = Q_MIN_RAD[j] + READY_SPREAD_RAD[j], Q_MAX_RAD[j] - READY_SPREAD_RAD[j]
         copies = copies[(copies >= lo) & (copies <= hi)]
-        if not np.any(fold_sector(copies) == fold_sector(q[j])):
+        if not np.any(fold_sector(copies, j) == fold_sector(q[j], j)):
             return f"{JOINT_NAMES[j]} at {q[j]:.2f} rad: the ready pose lies past a fold or the joint limit"
     return None

@@ -80,10 +80,10 @@ def policy_view(q_rad: np.ndarray, revolutions_rad: np.ndarray) -> np.ndarray:
 
 def ready_copy_near(q_rad: np.ndarray) -> np.ndarray:
     """The ready pose turned, joint by joint, by whole revolutions so it is reachable from `q_rad`
-    with the least winding, within the joint range: the same arm. The elbow and wrist 2 cannot pass
-    an odd multiple of pi (the forearm folds onto the upper arm and the shoulder, wrist 3 onto the
-    forearm), so theirs is the copy between the same two odd multiples as `q_rad`; the other joints
-    turn freely and take the nearest copy."""
+    with the least winding, within the joint range: the same arm. The shoulder, elbow, wrist 1 and
+    wrist 2 cannot pass their folds (`core.robot.FOLD_RAD`: the upper arm into the ground, the forearm
+    onto the upper arm and the shoulder, wrist 3 onto the forearm), so theirs is the copy between the
+    same two folds as `q_rad`; the base and wrist 3 turn freely and take the nearest copy."""
     q = np.asarray(q_rad, float)
     out = READY_Q_RAD.copy()
     for j in range(N_JOINTS):
@@ -91,7 +91,7 @@ def ready_copy_near(q_rad: np.ndarray) -> np.ndarray:
         lo, hi = Q_MIN_RAD[j] + READY_SPREAD_RAD[j], Q_MAX_RAD[j] - READY_SPREAD_RAD[j]
         copies = copies[(copies >= lo) & (copies <= hi)]
         if j in FOLDING_JOINTS:
-            same = copies[fold_sector(copies) == fold_sector(q[j])]
+            same = copies[fold_sector(copies, j) == fold_sector(q[j], j)]
             copies = same if same.size else copies
         out[j] = copies[np.argmin(np.abs(copies - q[j]))]
     return out
@@ -142,7 +142,7 @@ class PlanStatus(Enum):
     START_BLOCKED = "start refused"
     """The start is outside the joint range, in contact or inside a clearance (`start_problem`)."""
     WOUND = "wound past a fold"
-    """The elbow or wrist 2 would have to turn through a fold or a joint limit (`wound_past_a_fold`)."""
+    """A folding joint would have to turn through a fold or a joint limit (`wound_past_a_fold`)."""
     NO_HANDOFF = "no clear handoff pose"
     NO_PATH = "no path found"
 

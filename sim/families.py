@@ -95,9 +95,10 @@ class StartEnvelope:
     stowed_wrist_2_rad: tuple[float, float] = (-3.1416, 3.1416)
     stowed_wrist_3_rad: tuple[float, float] = (-3.1416, 3.1416)
     any_rad: tuple[float, float] = (-2 * np.pi, 2 * np.pi)
-    """Every joint's whole range (UR10 datasheet: +-360 deg), less the stretches of the elbow and wrist 2
-    from which no collision-free motion leads to the ready pose (`core.robot.wound_past_a_fold`: the
-    joint space falls apart at the folds, and 44 % of it holds no ready pose)."""
+    """Every joint's whole range (UR10 datasheet: +-360 deg), less the stretches of the shoulder, elbow,
+    wrist 1 and wrist 2 from which no collision-free motion leads to the ready pose
+    (`core.robot.wound_past_a_fold`: the joint space falls apart at the folds, and 57 % of it holds no
+    ready pose)."""
     moved_start_margin_m: float = 0.04
     """Gap a `stowed` or `any` start keeps to obstacles, the ground and the arm's own links: more than
     the safety monitor's 30 mm threshold, which refuses every motion from a pose already inside it."""

@@ -80,6 +80,49 @@ def test_the_handoff_copy_stays_on_the_elbow_and_wrists_side_of_their_folds():
     assert wound_past_a_fold(q) is not None and wound_past_a_fold(READY_Q_RAD) is None
 
 
+def _self_slack(planner, q: np.ndarray) -> float:
+    """The smallest margin over the filter's requirement of the rows between the arm's own links."""
+    d, _ = planner.rows.evaluate(q)
+    own = planner.rows.is_self_row & planner.rows.active
+    return float(np.min((d - planner.rows.d_min)[own]))
+
+
+def test_wrist_1_folds_at_half_pi_whatever_wrist_2_does(planner):
+    # Wrist 3 folds back onto the forearm: at wrist 1 = pi/2 no wrist 2 keeps the filter's distance
+    # between the arm's own links, in any posture of the shoulder and elbow; at the ready pose's
+    # wrist 1 some wrist 2 does. So wrist 1 cannot turn through pi/2 + 2 pi k.
+    wrist_2 = np.linspace(-np.pi, np.pi, 181)
+    for shoulder, elbow in ((-np.pi / 2, 0.5), (-1.0, 1.5), (-2.0, -1.2)):
+        q = READY_Q_RAD.copy()
+        q[1], q[2] = shoulder, elbow
+        folded = [_self_slack(planner, np.r_[q[:3], np.pi / 2, w2, 0.0]) for w2 in wrist_2]
+        open_ = [_self_slack(planner, np.r_[q[:3], -np.pi / 2, w2, 0.0]) for w2 in wrist_2]
+        assert max(folded) < 0.0 < max(open_)
+
+
+def test_a_start_with_wrist_1_past_its_fold_is_refused(planner):
+    q = READY_Q_RAD.copy()
+    q[3] = -6.0  # between the folds at -7 pi/2 and -3 pi/2: their ready copy (-5 pi/2) is past the limit
+    assert "wrist_1" in wound_past_a_fold(q)
+    assert start_problem(planner.rows, q) is None and planner.plan(q).status == PlanStatus.WOUND
+    q[3] = -4.0  # between the folds at -3 pi/2 and pi/2, as the ready pose is
+    assert wound_past_a_fold(q) is None and ready_copy_near(q)[3] == READY_Q_RAD[3]
+    q[3] = 4.0  # past the fold at pi/2: the copy a revolution up
+    assert wound_past_a_fold(q) is None and ready_copy_near(q)[3] == pytest.approx(READY_Q_RAD[3] + 2 * np.pi)
+
+
+def test_the_shoulder_folds_at_half_pi_the_upper_arm_in_the_ground(planner):
+    ground = [i for i in range(len(planner.rows.d_min)) if planner.rows.names[i] == "upper_arm / ground"]
+    for elbow, wrist_1 in itertools.product(np.linspace(-np.pi, np.pi, 9), np.linspace(-np.pi, np.pi, 5)):
+        q = READY_Q_RAD.copy()
+        q[1], q[2], q[3] = np.pi / 2, elbow, wrist_1
+        d, _ = planner.rows.evaluate(q)
+        assert d[ground[0]] < planner.rows.d_min[ground[0]]
+    q = READY_Q_RAD.copy()
+    q[1] = -6.2  # the upper arm level, a revolution below the copies of the ready pose's: past the fold
+    assert "shoulder_lift" in wound_past_a_fold(q)
+
+
 def test_stowed_starts_get_a_clear_path_into_the_ready_envelope(planner):
     plans = [planner.plan(q) for q in _stowed(6, seed=1)]
     assert sum(p.status == PlanStatus.OK for p in plans) >= 5

@@ -35,6 +35,8 @@ class Master:
         self.feedback: dict[int, tuple[int, int]] = {}
         self.counter = {i: 0 for i in NODE_IDS}
         self.got = threading.Event()
+        self.syncs = 0
+        """SYNCs sent so far."""
         for i in NODE_IDS:
             self.net.subscribe(FEEDBACK_BASE + i, self._on_feedback)
 
@@ -61,11 +63,22 @@ class Master:
         self.feedback.clear()
         self.got.clear()
         self.net.send_message(SYNC_COB, b"")
+        self.syncs += 1
         assert self.got.wait(1.0), "no feedback after SYNC"
         return dict(self.feedback)
 
     def close(self) -> None:
         self.net.disconnect()
+
+
+def _eventually(condition, timeout_s: float = 2.0) -> bool:
+    """Whether `condition()` holds within `timeout_s` (the virtual bus delivers in another thread)."""
+    end = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > end:
+            return False
+        time.sleep(0.001)
+    return True
 
 
 def _operational(master) -> dict[int, int]:
@@ -193,12 +206,16 @@ def test_realtime_drives_run_one_cycle_per_sync_and_their_own_clock_without_it(r
         try:
             q0 = _operational(master)
             _enable(master, q0)
+            # The feedback a cycle waits for may be a free-running cycle's, sent while its SYNC was on
+            # the way: count from when the drives have taken every SYNC sent.
+            assert _eventually(lambda: arm.synced_cycles == master.syncs)
             c0, s0 = arm.cycles, arm.synced_cycles
             target = q0[6]
             for _ in range(60):  # SYNCs far faster than the drives' own period
                 target += rad_to_counts(0.002)
                 fb = master.cycle({i: (cia402.ENABLE_OPERATION, target if i == 6 else q0[i]) for i in NODE_IDS})
             # One cycle per SYNC (the old drive clock ran one per period, whatever the SYNCs did).
+            assert _eventually(lambda: arm.synced_cycles == master.syncs)
             assert arm.synced_cycles - s0 == 60 and arm.cycles - c0 >= 60
             assert abs(counts_to_rad(fb[6][1] - target)) < 0.01
             # A command no SYNC follows: the drives' clock goes on, holding the last latched target.

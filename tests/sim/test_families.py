@@ -97,6 +97,8 @@ def test_any_start_lies_where_a_collision_free_motion_leads_to_the_ready_pose():
     assert all(wound_past_a_fold(q) is None for q in starts)
     # The elbow at pi/2 has copies on both sides of the fold at -pi; past +pi it has none.
     assert starts[:, 2].max() < np.pi and starts[:, 2].min() < -np.pi < starts[:, 2].max()
+    # Wrist 1 at -pi/2 has copies on both sides of its fold at pi/2; below -3 pi/2 it has none.
+    assert starts[:, 3].min() > -1.5 * np.pi and starts[:, 3].min() < np.pi / 2 < starts[:, 3].max()
 
 
 def test_the_same_seed_gives_the_same_scenes_and_targets_for_every_start_kind():
