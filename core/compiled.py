@@ -11,6 +11,7 @@ HOTSTICK_JIT=0 forces the VM; HOTSTICK_CACHE sets the cache folder (default ~/.c
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import os
 import shutil
@@ -63,6 +64,22 @@ def shared_library(name: str, write_source, key: str, flags: tuple[str, ...] = (
         subprocess.run(cmd, check=True, capture_output=True, timeout=300)
         os.replace(out, so)
     return so
+
+
+def c_library(source: Path, flags: tuple[str, ...] = ()) -> ctypes.CDLL | None:
+    """A C source file of the project compiled (once per machine, `shared_library`) and loaded; None
+    without a working compiler (the caller keeps its numpy or Python path)."""
+    text = source.read_text()
+    key = hashlib.sha256((text + " ".join(flags)).encode()).hexdigest()[:24]
+
+    def write(folder: Path) -> Path:
+        return Path(shutil.copy(source, folder / source.name))
+
+    try:
+        so = shared_library(source.stem, write, key, flags)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return None if so is None else ctypes.CDLL(str(so))
 
 
 def native(fn: ca.Function) -> ca.Function:

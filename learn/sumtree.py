@@ -23,9 +23,6 @@ reference the tests hold the kernel to.
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import shutil
-import subprocess
 from functools import lru_cache
 from pathlib import Path
 
@@ -36,21 +33,11 @@ _KERNEL_SOURCE = Path(__file__).with_name("sumtree_kernel.c")
 
 @lru_cache(maxsize=1)
 def _kernel() -> ctypes.CDLL | None:
-    from hotstick.core.compiled import shared_library
+    from hotstick.core.compiled import c_library
 
-    text = _KERNEL_SOURCE.read_text()
-    key = hashlib.sha256(text.encode()).hexdigest()[:24]
-
-    def write(folder: Path) -> Path:
-        return Path(shutil.copy(_KERNEL_SOURCE, folder / _KERNEL_SOURCE.name))
-
-    try:
-        so = shared_library("sumtree_kernel", write, key)
-    except (OSError, subprocess.SubprocessError):
+    lib = c_library(_KERNEL_SOURCE)
+    if lib is None:
         return None
-    if so is None:
-        return None
-    lib = ctypes.CDLL(str(so))
     p, i64 = ctypes.c_void_p, ctypes.c_int64
     lib.st_update.argtypes = [p, p, i64, i64, p, p, i64]
     lib.st_find.argtypes = [p, i64, i64, i64, p, p, i64]

@@ -15,10 +15,7 @@ physics stepped some other way (RK4, dm_control's non-legacy step).
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import os
-import shutil
-import subprocess
 from functools import lru_cache
 from pathlib import Path
 
@@ -30,29 +27,20 @@ from hotstick.core.robot import DQ_MAX_RAD_S, DRIVE_POSITION_GAIN_PER_S, N_JOINT
 _KERNEL_SOURCE = Path(__file__).with_name("drive_plan_kernel.c")
 _KERNEL_FLAGS = ("-ffp-contract=off",)  # no fused multiply-adds: the same bits as numpy's arithmetic
 _NEG_DQ_MAX_RAD_S = -DQ_MAX_RAD_S
-_DQ_MAX = np.ascontiguousarray(DQ_MAX_RAD_S, dtype=np.float64)
 
 
 @lru_cache(maxsize=1)
 def _kernel() -> tuple[ctypes.CDLL, int, int] | None:
     """The compiled kernel and the addresses of mj_step1 and mj_step2, or None."""
-    from hotstick.core.compiled import shared_library
+    from hotstick.core.compiled import c_library
 
-    text = _KERNEL_SOURCE.read_text()
-    key = hashlib.sha256((text + " ".join(_KERNEL_FLAGS)).encode()).hexdigest()[:24]
-
-    def write(folder: Path) -> Path:
-        return Path(shutil.copy(_KERNEL_SOURCE, folder / _KERNEL_SOURCE.name))
-
-    try:
-        so = shared_library("drive_plan_kernel", write, key, _KERNEL_FLAGS)
-        if so is None:
-            return None
-        # The library the mujoco package has loaded already (dlopen gives the same one back).
-        libmujoco = ctypes.CDLL(_libmujoco_path(), mode=os.RTLD_NOLOAD | os.RTLD_GLOBAL)
-    except (OSError, subprocess.SubprocessError):
+    lib = c_library(_KERNEL_SOURCE, _KERNEL_FLAGS)
+    if lib is None:
         return None
-    lib = ctypes.CDLL(str(so))
+    try:  # the library the mujoco package has loaded already (dlopen gives the same one back)
+        libmujoco = ctypes.CDLL(_libmujoco_path(), mode=os.RTLD_NOLOAD | os.RTLD_GLOBAL)
+    except OSError:
+        return None
     p, i64, f64 = ctypes.c_void_p, ctypes.c_long, ctypes.c_double
     lib.hs_follow_plan.argtypes = [p, p, p, p, i64, i64, i64, i64, p, f64, p, p, p, p, p, f64]
     lib.hs_follow_plan.restype = ctypes.c_int
@@ -127,7 +115,7 @@ class DrivePlan:
             N_JOINTS,
             self.feed.ctypes.data,
             float(DRIVE_POSITION_GAIN_PER_S),
-            _DQ_MAX.ctypes.data,
+            DQ_MAX_RAD_S.ctypes.data,  # float64, contiguous
             data.qpos.ctypes.data,
             data.ctrl.ctypes.data,
             data.site_xpos[self.tip_site].ctypes.data,
