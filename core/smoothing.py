@@ -53,6 +53,18 @@ class JerkLimitedSmoother:
         self._trajectory = ruckig.Trajectory(N_JOINTS)
         self.state = Setpoint(np.zeros(N_JOINTS), np.zeros(N_JOINTS), np.zeros(N_JOINTS))
 
+    @property
+    def synchronized(self) -> bool:
+        """Whether the joints move in step (Ruckig's phase synchronization: along the command, a straight
+        line in joint space where the state allows it, else all reaching it at once) rather than each
+        as fast as its own limits allow. Off by default; a stop is never synchronized by the caller
+        that brakes, so it is the stop the monitor checks."""
+        return self._inp.synchronization == ruckig.Synchronization.Phase
+
+    @synchronized.setter
+    def synchronized(self, on: bool) -> None:
+        self._inp.synchronization = ruckig.Synchronization.Phase if on else ruckig.Synchronization.No
+
     def reset(
         self, q_rad: np.ndarray, dq_rad_s: np.ndarray | None = None, ddq_rad_s2: np.ndarray | None = None
     ) -> None:

@@ -88,6 +88,13 @@ class SafetyConfig:
     cross the filter's requirement, and again where it is about to come within this distance of the
     monitor's threshold: inside the margin, the rows ask only what braking gives, and the smoother's
     lag let stop ends slide from there into the monitor's refusal (7 of 30 paper episodes)."""
+    stop_creep_horizon_cycles: float = 25.0
+    """... but only where the stop end comes closer fast enough to reach the monitor's threshold within
+    this many cycles. A setpoint starting from rest first moves every joint at its own jerk limit (the
+    smoother does not synchronize them), not along the command, so for a few cycles its stop end can
+    creep inward by fractions of a micrometre even where the command moves away; braking on any
+    creep at all held an arm that started inside the buffer (a ready start 22-33 mm from a post) at
+    rest for the whole episode."""
     monitor_backup_cycles: int = 50
     """A monitor refusal sends the next setpoint of the last verified stop (the backup) and lets the
     filter try again next cycle; this many refusals in a row (0.1 s at 500 Hz) latch the brake, as
@@ -246,7 +253,7 @@ def _cycle_function(
     arm = kin.symbolic
     hazards = ca.SX.sym("hazards", n_hazards, 7)
     d_min = ca.SX.sym("d_min", n_active)
-    d_hard = ca.SX.sym("d_hard", n_active)  # the monitor's thresholds plus the look-ahead buffer
+    d_floor = ca.SX.sym("d_floor", n_active)  # the monitor's thresholds now (lower for a tight start)
     v_prev = ca.SX.sym("v_prev", N_JOINTS)
     v_nom = ca.SX.sym("v_nom", N_JOINTS)
     dq, ddq = ca.SX.sym("dq", N_JOINTS), ca.SX.sym("ddq", N_JOINTS)
@@ -282,7 +289,8 @@ def _cycle_function(
     q1 = arm.q + dq * dt + 0.5 * ddq * dt * dt  # the setpoint one cycle on, acceleration held
     q_ahead = q1 + _stop_displacement(dq + ddq * dt, ddq, a_dm, j_dm)
     d_ahead, _ = at(q_ahead, arm.tool, hazards)
-    crossing = (d_ahead < d_min) * (d_stop >= d_min) + (d_ahead < d_hard) * (d_ahead < d_stop)
+    creep = (d_stop - d_ahead) * cfg.stop_creep_horizon_cycles > d_ahead - d_floor
+    crossing = (d_ahead < d_min) * (d_stop >= d_min) + (d_ahead < d_floor + cfg.stop_lookahead_buffer_m) * creep
     losing = ca.sum1(crossing) if n_active else ca.DM(0)
     g_stop = jac_stop @ ca.diag(stop_gain)
     # Where the stop comes closest, for the rows in `whole_stop` (the tool against its own conductor): a
@@ -389,7 +397,7 @@ def _cycle_function(
     layout = hashlib.sha1(active.tobytes() + whole_stop.tobytes()).hexdigest()[:8]
     return ca.Function(
         f"hs_safety_cycle_{n_hazards}h_{n_active}r_{layout}",
-        [arm.q, v_prev, v_nom, dq, ddq, arm.tool, ca.reshape(hazards.T, -1, 1), d_min, d_hard],
+        [arm.q, v_prev, v_nom, dq, ddq, arm.tool, ca.reshape(hazards.T, -1, 1), d_min, d_floor],
         [
             ca.densify(slack),
             ca.densify(excess),
@@ -463,7 +471,7 @@ class SafetyFilter:
             target_conductor=target_conductor,
             tracking_error_m=cfg.tracking_error_m,
         )
-        self._cycle.bind(8, watched.d_min[self._act] + cfg.stop_lookahead_buffer_m)
+        self._cycle.bind(8, watched.d_min[self._act])
         self._cond = self.rows.is_conductor_row[self._act]
         self._names = [self.rows.names[int(i)] for i in self._act]
         self._row_names = [
@@ -535,6 +543,11 @@ class SafetyFilter:
                 keep[r] = free.pop(0)
         self._slot_of = keep
         return np.array([keep[r] for r in live.tolist()], dtype=np.int64)
+
+    def follow_monitor(self, thresholds_m: np.ndarray) -> None:
+        """The monitor's thresholds now, one per row (`Monitor.thresholds_m`): the stop look-ahead
+        guards those, including a row a tight start has lowered until the arm moves away."""
+        self._cycle.bind(8, np.asarray(thresholds_m, float)[self._act])
 
     def clearance_slack(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[str]]:
         """Each constrained row's d - d_min, its gradient (rows, 6) and its name, at q (for analysis tools)."""

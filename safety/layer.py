@@ -86,6 +86,7 @@ class SafetyLayer:
         self.backups = 0
         """Cycles in which the monitor refused the setpoint and the last verified stop was followed."""
         self._refused_in_row = 0
+        self._followed_tight = False
 
     @property
     def last_command_rad_s(self) -> np.ndarray:
@@ -98,6 +99,8 @@ class SafetyLayer:
         self.smoother.reset(q_measured, dq_measured)
         self.filter.reset()
         self.monitor.rearm(q_measured)
+        self.filter.follow_monitor(self.monitor.thresholds_m)
+        self._followed_tight = self.monitor.tight
         self._v_cmd = np.array(self.smoother.state.dq_rad_s)
         self.braking, self.cause = False, ""
         self._refused_in_row = 0
@@ -144,13 +147,23 @@ class SafetyLayer:
             if fr.status == FilterStatus.FALLBACK:
                 self.brake(f"filter: {fr.reason}")
             else:
+                # Out of a tight start the joints move in step: unsynchronized, each joint first moves at
+                # its own jerk limit, not along the command, and the ratcheted threshold of the row the
+                # start holds (`Monitor.rearm`) refused that onset, which held the arm at rest. The
+                # setpoint is checked as any other; a brake or a backup (below) follows the
+                # unsynchronized stop the monitor verified.
+                self.smoother.synchronized = self.monitor.tight
                 status, sp = self.smoother.step(fr.command_rad_s)
+                self.smoother.synchronized = False
                 if status != SmoothStatus.OK:
                     self.brake("smoothing refused the command")
                 else:
                     mon = self.monitor.check(sp, previous)
                     if mon.ok:
                         self._refused_in_row = 0
+                        if self._followed_tight:  # the monitor raised a tight row's threshold
+                            self.filter.follow_monitor(self.monitor.thresholds_m)
+                            self._followed_tight = self.monitor.tight
                         self._v_cmd = sp.dq_rad_s if fr.stop_cycle else fr.command_rad_s
                         return CycleResult(
                             sp, False, "", fr, mon, fr.status == FilterStatus.MODIFIED, time.perf_counter() - t0

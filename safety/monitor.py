@@ -173,10 +173,13 @@ class Monitor:
         at_samples = ca.mmin(slack) if len(active) else ca.MX(np.inf)
         inf = ca.MX(np.inf)
         per_interval = ca.vertcat(*[ca.mmin(between[:, k]) if swept else inf for k in range(n - 1)])
+        closest = d[:, 0]  # each row's closest sample of the setpoint and its stop
+        for k in range(1, n):
+            closest = ca.fmin(closest, d[:, k])
         fn = ca.Function(
             f"hs_monitor_swept_{h}h_{len(active)}r_{n}s",
             [qs, vs, a0, dt, tool, haz, floor],
-            [at_samples, per_interval, ca.mmin(room), d[:, 0]],
+            [at_samples, per_interval, ca.mmin(room), closest],
         )
         self._fn = CompiledFunction(fn)
         self._rows_at = one  # uncompiled: for a re-arm's distances
@@ -276,7 +279,7 @@ class Monitor:
         at = self._traj.at_time
         for k, f in enumerate(self._fractions, start=1):
             self._qs[k], self._vs[k], _ = at(duration * f)
-        at_samples, between, room, d_setpoint = self._fn.call_free(
+        at_samples, between, room, closest = self._fn.call_free(
             (0, 1, 2, 3), self._qs.ravel(), self._vs.ravel(), ddq, duration / self._samples
         )
         if room[0] < 0.0:
@@ -288,7 +291,7 @@ class Monitor:
             self._refused_stop = duration
             return MonitorResult(False, CLEARANCE_REFUSAL, lowest, duration)
         if self._tight:
-            self._raise_floor(d_setpoint)
+            self._raise_floor(closest)
         return MonitorResult(True, "", lowest, duration)
 
     def explain_refusal(self, result: MonitorResult) -> str:
@@ -311,9 +314,24 @@ class Monitor:
         self._tight = bool(np.any(self._floor < self._d_min))
         self._fn.bind(6, self._floor)
 
-    def _raise_floor(self, d_setpoint: np.ndarray) -> None:
-        """An accepted setpoint's distances raise the tight rows' thresholds toward d_min, never lower."""
-        floor = np.maximum(self._floor, np.minimum(self._d_min, d_setpoint - START_TOLERANCE_M))
+    @property
+    def tight(self) -> bool:
+        """Some row's threshold is still lowered by the start (see `rearm`)."""
+        return self._tight
+
+    @property
+    def thresholds_m(self) -> np.ndarray:
+        """Each row's threshold now, over all `rows` (d_min; lower for a row a tight start holds)."""
+        full = self.rows.d_min.astype(float).copy()
+        full[self._active] = self._floor
+        return full
+
+    def _raise_floor(self, closest: np.ndarray) -> None:
+        """An accepted setpoint raises each tight row's threshold toward d_min, never lower: to where
+        its verified stop comes closest (sampled), so no later stop comes closer than one already
+        verified. (The setpoint's own distance asked more: an unsynchronized stop curves, and stops
+        of an arm moving away dipped micrometres below it, refused.)"""
+        floor = np.maximum(self._floor, np.minimum(self._d_min, closest - START_TOLERANCE_M))
         self._tight = bool(np.any(floor < self._d_min))
         self._floor = floor
         self._fn.bind(6, floor)

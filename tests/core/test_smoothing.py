@@ -28,3 +28,22 @@ def test_a_non_finite_target_is_refused_and_the_state_kept():
     status, q, _ = s.steps_toward(np.full(6, np.nan), 25)
     assert status == SmoothStatus.ERROR and len(q) == 0
     np.testing.assert_array_equal(s.state.q_rad, np.ones(6))
+
+
+def test_synchronized_joints_move_along_the_command_from_rest():
+    # Unsynchronized, every joint starts at its own jerk limit whatever the command's size, so the first
+    # cycles move the arm along the signs of the command, not along it.
+    v = np.array([-0.01, -0.2, 0.05, 0.3, -0.02, 0.1])
+    paths = {}
+    for sync in (False, True):
+        sm = JerkLimitedSmoother(0.002)
+        sm.reset(np.zeros(6))
+        sm.synchronized = sync
+        assert sm.synchronized is sync
+        for _ in range(5):
+            status, sp = sm.step(v)
+            assert status == SmoothStatus.OK
+        paths[sync] = sp.q_rad / np.linalg.norm(sp.q_rad)
+    along = v / np.linalg.norm(v)
+    assert paths[True] @ along > 1 - 1e-6
+    assert paths[False] @ along < 0.9

@@ -1,3 +1,6 @@
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -293,3 +296,41 @@ def test_the_tool_keeps_off_non_target_conductors_by_their_position_uncertainty_
     for j in range(SCENE.n_conductors, h):
         assert qp.rows.d_min[tool + j] == pytest.approx(cfg.contact_margin_m)
         assert watched.d_min[tool + j] == pytest.approx(cfg.tracking_error_m)
+
+
+TIGHT_STARTS = json.loads(Path(__file__).with_name("tight_starts.json").read_text())["starts"]
+
+
+@pytest.mark.parametrize("case", TIGHT_STARTS, ids=lambda c: f"episode{c['episode']}")
+def test_an_arm_started_beside_a_post_gets_going(case):
+    # Held-out ready starts 22 and 32 mm from a post (inside the monitor's 30 mm, or within the stop
+    # look-ahead's buffer of it). The layer held both at rest for the whole episode: each joint's
+    # jerk-limited onset, not along the command, crept the stop end inward by micrometres, and the
+    # look-ahead (and, inside the threshold, the ratcheted floor) answered with stop cycles.
+    from hotstick.core.scenario import parse_scenario
+
+    sc = parse_scenario(case["scenario"])
+    kin = Kinematics(RobotDescription(tool=sc.tool))
+    layer = SafetyLayer(
+        kin,
+        SceneGeometry.from_scenario(sc),
+        position_uncertainty_m=sc.position_uncertainty_m,
+        target_conductor=case["target_conductor"],
+        config=TEST_CFG,
+    )
+    q0 = np.array(case["q0_rad"])
+    rows = layer.monitor.rows
+    hazard = np.flatnonzero(rows.active & rows.is_hazard_row)
+    start = rows.evaluate(q0)[0][hazard]
+    layer.rearm(q0)
+    v = np.array(case["nominal_rad_s"])
+    sp = None
+    for _ in range(400):  # 0.8 s
+        r = layer.step(v, sp.q_rad if sp is not None else q0)
+        assert not r.braking, r.cause
+        sp = r.setpoint
+        d = rows.evaluate(sp.q_rad)[0][hazard]
+        # No row the start holds inside the monitor's threshold comes closer than at the start.
+        inside = start < rows.d_min[hazard]
+        assert np.all(d[inside] >= start[inside] - 1e-4)
+    assert np.linalg.norm(sp.q_rad - q0) > 0.1  # it got going
