@@ -47,6 +47,7 @@ from hotstick.safety.monitor import monitor_rows
 _INF = osqp.constant("OSQP_INFTY")  # OSQP reads bounds at or beyond this as absent
 _SOLVED = osqp.constant("OSQP_SOLVED")
 _INFEASIBLE = osqp.constant("OSQP_PRIMAL_INFEASIBLE")
+_RHO = 0.1  # OSQP's initial ADMM step size
 
 
 @dataclass(frozen=True)
@@ -220,7 +221,9 @@ class _Solver:
     def __init__(self, prob: osqp.OSQP) -> None:
         self.prob = prob
         self.ext = getattr(prob, "_solver", None)
-        self.direct = all(hasattr(self.ext, a) for a in ("update_data_vec", "update_data_mat", "solve", "info"))
+        self.direct = all(
+            hasattr(self.ext, a) for a in ("update_data_vec", "update_data_mat", "solve", "info", "update_rho")
+        )
 
     def update(self, q: np.ndarray, l: np.ndarray, u: np.ndarray, ax: np.ndarray) -> None:  # noqa: E741
         if self.direct:
@@ -232,6 +235,15 @@ class _Solver:
     def cold_start(self) -> None:
         n, m = self.prob.n, self.prob.m
         self.prob.warm_start(x=np.zeros(n), y=np.zeros(m))
+
+    def restart(self, rho: float) -> None:
+        """As set up: a cold start and the initial step size (adaptive rho changes it as it solves, and
+        keeps it from one solve to the next, so an episode's solves depended on the episodes before)."""
+        self.cold_start()
+        if self.direct:
+            self.ext.update_rho(rho)
+        else:
+            self.prob.update_settings(rho=rho)
 
     def solve(self) -> tuple[int, str, np.ndarray, int]:
         if self.direct:
@@ -517,7 +529,7 @@ class SafetyFilter:
             # computed from the placeholder block, then applied to every later cycle's rows (with it,
             # ADMM needed 10-30x the iterations and often did not converge in 800).
             scaling=0,
-            rho=0.1,
+            rho=_RHO,
             adaptive_rho_interval=25,  # fixed, not timed: the same inputs give the same iterations
         )
         self._solver = _Solver(prob)
@@ -572,7 +584,7 @@ class SafetyFilter:
     def reset(self) -> None:
         """Forget the warm start and the row slots (a new episode, or a re-arm): each run starts from
         the same solver state, so its result does not depend on what ran before."""
-        self._solver.cold_start()
+        self._solver.restart(_RHO)
         self._slot_of = {}
         self._live = np.zeros(0, np.int64)
         self._slots = np.zeros(0, np.int64)

@@ -334,3 +334,34 @@ def test_an_arm_started_beside_a_post_gets_going(case):
         inside = start < rows.d_min[hazard]
         assert np.all(d[inside] >= start[inside] - 1e-4)
     assert np.linalg.norm(sp.q_rad - q0) > 0.1  # it got going
+
+
+def test_an_episode_after_a_rearm_does_not_depend_on_what_ran_before():
+    # OSQP adapts its step size as it solves and keeps it: without resetting it at a re-arm, an
+    # evaluation episode's outcome depended on the episodes run before it in the same process.
+    case = TIGHT_STARTS[1]
+    from hotstick.core.scenario import parse_scenario
+
+    sc = parse_scenario(case["scenario"])
+    kin = Kinematics(RobotDescription(tool=sc.tool))
+
+    def make() -> SafetyLayer:
+        return SafetyLayer(
+            kin,
+            SceneGeometry.from_scenario(sc),
+            position_uncertainty_m=sc.position_uncertainty_m,
+            target_conductor=case["target_conductor"],
+            config=TEST_CFG,
+        )
+
+    def run(layer: SafetyLayer, q0: np.ndarray, commands: np.ndarray) -> np.ndarray:
+        layer.rearm(q0)
+        return np.array([layer.step(v).setpoint.q_rad for v in commands])
+
+    rng = np.random.default_rng(3)
+    q0 = np.array(case["q0_rad"])
+    commands = np.array(case["nominal_rad_s"]) + rng.normal(0.0, 0.3, (150, 6))
+    fresh = run(make(), q0, commands)
+    used = make()
+    run(used, q0 + rng.normal(0.0, 0.05, 6), rng.uniform(-1.5, 1.5, (300, 6)))
+    np.testing.assert_array_equal(run(used, q0, commands), fresh)
