@@ -166,6 +166,8 @@ class ClearanceRows:
             if j < N_ARM or kinematics.tool_params[0] > 0:
                 d_min[N_CAPS * h + N_CAPS + k] = own
         self.d_min = d_min
+        self.tool_off_conductor_m = contact_margin_m + position_uncertainty_m
+        """What the tool keeps from a conductor it must not touch (every one but its target)."""
         self.target_row = (
             (N_CAPS - 1) * h + target_conductor if 0 <= target_conductor < nc and kinematics.tool_params[0] > 0 else -1
         )

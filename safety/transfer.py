@@ -200,6 +200,13 @@ class JointSpacePlanner:
     ) -> None:
         """`rows`: the safety filter's (`SafetyFilter.rows`), whose margins `safety` are."""
         self.rows = rows
+        # The tool keeps off its target conductor as off any other: the policy brings it there, a
+        # transfer has no business touching it (planned to the filter's touching requirement, a
+        # transfer's chord between checks laid the tool on its line, which then held it there for the
+        # rest of the episode: 5 of 14 stowed liveline episodes lost through the layer).
+        self._d_min = rows.d_min.copy()
+        if rows.target_row >= 0:
+            self._d_min[rows.target_row] = rows.tool_off_conductor_m
         self.cfg = config or TransferConfig()
         self.safety = safety or SafetyConfig()
         self._extra_m = self.cfg.clearance_extra_m
@@ -211,7 +218,7 @@ class JointSpacePlanner:
         the arm's own links keep the filter's margin only (a wrist beside the forearm has no more
         room than that in many poses)."""
         extra = np.where(self.rows.is_self_row, 0.0, extra_m)
-        return np.where(self.rows.active, self.rows.d_min + extra, -np.inf)
+        return np.where(self.rows.active, self._d_min + extra, -np.inf)
 
     def _distances(self, q_rad: np.ndarray) -> np.ndarray:
         """Each row's distance at q; +inf for a row no motion changes (the shoulder capsule's height
@@ -228,9 +235,10 @@ class JointSpacePlanner:
         return np.minimum(self._wanted, d - START_TOLERANCE_M)
 
     def _slack(self, q_rad: np.ndarray) -> float:
-        """The smallest margin over the filter's requirement, of every active row."""
+        """The smallest margin over the planner's requirement (the filter's, the tool off its target
+        line), of every active row."""
         d = self._distances(q_rad)
-        return float(np.min(np.where(self.rows.active, d - self.rows.d_min, np.inf)))
+        return float(np.min(np.where(self.rows.active, d - self._d_min, np.inf)))
 
     def clear(self, q_rad: np.ndarray) -> bool:
         """Every row at least its requirement plus the extra, and inside the joint range."""

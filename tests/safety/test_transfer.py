@@ -1,6 +1,8 @@
 """The planned transfer from a start outside the ready envelope: refusals, the plan, its following."""
 
 import itertools
+import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -182,3 +184,28 @@ def test_where_no_path_keeps_the_full_extra_a_narrower_one_the_filter_allows_is_
     for a, b in itertools.pairwise(plan.waypoints_rad):
         for f in np.linspace(0, 1, 40):
             assert np.all(distances(a + f * (b - a)) >= need - 1e-9)
+
+
+STOWED = json.loads(Path(__file__).with_name("stowed_starts.json").read_text())["starts"]
+
+
+@pytest.mark.parametrize("case", STOWED, ids=lambda c: f"episode{c['episode']}")
+def test_a_transfer_keeps_the_tool_off_its_target_line(case):
+    # Held-out stowed liveline starts whose transfers, planned to the filter's touching requirement
+    # for the tool's own line, laid the tool on it between checks; the line held it there, the
+    # follower pressed on, and the episode ran out. A transfer keeps the tool off its target as off
+    # any other conductor.
+    from hotstick.core.scenario import parse_scenario
+
+    sc = parse_scenario(case["scenario"])
+    kin = Kinematics(RobotDescription(tool=sc.tool))
+    rows = filter_rows(
+        kin, SceneGeometry.from_scenario(sc), sc.position_uncertainty_m, case["target_conductor"], SafetyConfig()
+    )
+    plan = JointSpacePlanner(rows).plan(np.array(case["q0_rad"]))
+    assert plan.status == PlanStatus.OK
+    assert rows.target_row >= 0 and rows.tool_off_conductor_m > rows.d_min[rows.target_row]
+    for a, b in itertools.pairwise(plan.waypoints_rad):
+        for f in np.linspace(0, 1, 80):
+            d = rows.evaluate(a + f * (b - a))[0][rows.target_row]
+            assert d >= rows.tool_off_conductor_m
