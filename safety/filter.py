@@ -129,6 +129,9 @@ class SafetyConfig:
 MID_STOP_FRACTIONS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 """Where along a stop (fractions of its joint-space displacement) the rows that must hold over the whole
 stop are looked at, besides its end; the closest of these is kept (see `_cycle_function`)."""
+OPPOSITE_ROWS_TOL = 1e-3
+"""Two QP rows whose unit normals' dot product is below -1 + this count as nearly opposite (see
+`SafetyFilter._fold_opposite_rows`)."""
 WHOLE_STOP_CLEAR_M = 0.01
 """... while the row is this far beyond its requirement: closer, the tool touches its line and may
 slide along it."""
@@ -581,6 +584,39 @@ class SafetyFilter:
         terms = self.cycle_terms(q, v_prev, v_nominal, dq, ddq)
         return terms[8], terms[9]
 
+    def _fold_opposite_rows(
+        self, live: np.ndarray, slots: np.ndarray, u_brake: np.ndarray, box_l: np.ndarray, box_u: np.ndarray
+    ) -> bool:
+        """After a failed retry: each pair of the retry's live rows g_i u >= l_i, g_j u >= l_j that are nearly opposite
+        (g_i . g_j < -1 + OPPOSITE_ROWS_TOL) becomes g_i u = g_i u_b and (g_i + g_j) u >= (g_i + g_j) u_b,
+        with u_b braking. Braking meets both rows (the retry asks no more of any row), so that pair is
+        a subset of the two rows' set, holds u_b, and is well conditioned: g_i + g_j is nearly
+        orthogonal to g_i. Between two nearly opposite rows ADMM crawls along the sliver they leave
+        (a tool's stop passing its own line: the rows for the stop's end and for its closest point
+        pull opposite ways), and 20,000 iterations did not reach "solved". Changes the QP's rows in
+        place; True if any pair was folded (the caller restores the upper bounds)."""
+        if live.size < 2 or np.any(u_brake < box_l) or np.any(u_brake > box_u):
+            return False
+        g = self._block[slots]
+        opposite = np.argwhere(np.triu(g @ g.T < -1.0 + OPPOSITE_ROWS_TOL, 1))
+        used: set[int] = set()
+        for i, j in opposite.tolist():
+            if i in used or j in used:
+                continue
+            li, lj = self._l[slots[i]], self._l[slots[j]]
+            if not (g[i] @ u_brake >= li - 1e-9 and g[j] @ u_brake >= lj - 1e-9):
+                continue  # braking must meet both, or the folded pair would not lie inside them
+            used.update((i, j))
+            e = g[i] + g[j]
+            e /= max(float(np.linalg.norm(e)), 1e-12)
+            si, sj = slots[i], slots[j]
+            self._block[sj] = e
+            self._l[si] = self._u[si] = float(g[i] @ u_brake)
+            self._l[sj] = float(e @ u_brake)
+        if used:
+            self._Ax[self._dense_idx] = self._block.T.ravel()
+        return bool(used)
+
     def reset(self) -> None:
         """Forget the warm start and the row slots (a new episode, or a re-arm): each run starts from
         the same solver state, so its result does not depend on what ran before."""
@@ -667,6 +703,15 @@ class SafetyFilter:
             self._solver.cold_start()
             status_val, status, x, it = self._solver.solve()
             self.last_iterations += it
+        if status_val != _SOLVED and self._fold_opposite_rows(
+            live, slots, np.clip(-v_prev / self._d, -1.0, 1.0), box_l, box_u
+        ):
+            # The retry's rows with each nearly opposite pair folded (see `_fold_opposite_rows`).
+            self._solver.update(self._qvec, self._l, self._u, self._Ax)
+            self._solver.cold_start()
+            status_val, status, x, it = self._solver.solve()
+            self.last_iterations += it
+            self._u[:n] = _INF
         if status_val != _SOLVED:
             return self._fallback(f"QP {status}", t0, slack, cslack)
         v = v_prev + self._d * np.asarray(x[:N_JOINTS], float)

@@ -365,3 +365,32 @@ def test_an_episode_after_a_rearm_does_not_depend_on_what_ran_before():
     used = make()
     run(used, q0 + rng.normal(0.0, 0.05, 6), rng.uniform(-1.5, 1.5, (300, 6)))
     np.testing.assert_array_equal(run(used, q0, commands), fresh)
+
+
+def test_a_qp_between_nearly_opposite_rows_is_solved():
+    # Held-out liveline episode 311 (tests/safety/opposite_rows.npz: the filter's inputs from the
+    # re-arm on): the tool's stop passes its own line, the rows for the stop's end and for its closest
+    # point are nearly opposite, and only a sliver around braking is feasible. ADMM ran to its
+    # iteration limit at the last cycle (20,000 iterations did not do); the retry folds the pair.
+    from hotstick.core.scenario import parse_scenario
+
+    case = np.load(Path(__file__).with_name("opposite_rows.npz"))
+    sc = parse_scenario(json.loads(str(case["scenario"])))
+    f = SafetyFilter(
+        Kinematics(RobotDescription(tool=sc.tool)),
+        SceneGeometry.from_scenario(sc),
+        position_uncertainty_m=sc.position_uncertainty_m,
+        target_conductor=int(case["target_conductor"]),
+        config=SafetyConfig(),
+    )
+    f.reset()
+    for c in case["cycles"]:
+        q, v_nom, v_prev, dq, ddq = c.reshape(5, 6)
+        r = f.filter(q, v_nom, v_prev, dq, ddq)
+        assert r.status != FilterStatus.FALLBACK, r.reason
+    # The last command keeps every row the retry asks for (what braking gives, at least).
+    _, excess, rows, rhs, rhs_braking, box_l, box_u, *_ = f.cycle_terms(q, v_prev, v_nom, dq, ddq)
+    u = (r.command_rad_s - v_prev) / (DDQ_MAX_RAD_S2 * f.cfg.cycle_s)
+    live = excess > 0
+    assert np.all(rows.reshape(-1, 6)[live] @ u >= np.minimum(rhs, rhs_braking)[live] - 10 * f.cfg.tolerance)
+    assert np.all(u >= box_l - 1e-9) and np.all(u <= box_u + 1e-9)
