@@ -57,8 +57,8 @@ class JerkLimitedSmoother:
     def synchronized(self) -> bool:
         """Whether the joints move in step (Ruckig's phase synchronization: along the command, a straight
         line in joint space where the state allows it, else all reaching it at once) rather than each
-        as fast as its own limits allow. Off by default; a stop is never synchronized by the caller
-        that brakes, so it is the stop the monitor checks."""
+        as fast as its own limits allow. Off by default; the safety layer never synchronizes a brake
+        or a backup, so each follows the stop the monitor checked."""
         return self._inp.synchronization == ruckig.Synchronization.Phase
 
     @synchronized.setter

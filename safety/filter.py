@@ -92,7 +92,7 @@ class SafetyConfig:
     stop_creep_horizon_cycles: float = 25.0
     """... but only where the stop end comes closer fast enough to reach the monitor's threshold within
     this many cycles. A setpoint starting from rest first moves every joint at its own jerk limit (the
-    smoother does not synchronize them), not along the command, so for a few cycles its stop end can
+    smoother synchronizes them only out of a tight start), not along the command, so for a few cycles its stop end can
     creep inward by fractions of a micrometre even where the command moves away; braking on any
     creep at all held an arm that started inside the buffer (a ready start 22-33 mm from a post) at
     rest for the whole episode."""
@@ -224,9 +224,7 @@ class _Solver:
     def __init__(self, prob: osqp.OSQP) -> None:
         self.prob = prob
         self.ext = getattr(prob, "_solver", None)
-        self.direct = all(
-            hasattr(self.ext, a) for a in ("update_data_vec", "update_data_mat", "solve", "info", "update_rho")
-        )
+        self.direct = all(hasattr(self.ext, a) for a in ("update_data_vec", "update_data_mat", "solve", "info"))
 
     def update(self, q: np.ndarray, l: np.ndarray, u: np.ndarray, ax: np.ndarray) -> None:  # noqa: E741
         if self.direct:
@@ -243,7 +241,7 @@ class _Solver:
         """As set up: a cold start and the initial step size (adaptive rho changes it as it solves, and
         keeps it from one solve to the next, so an episode's solves depended on the episodes before)."""
         self.cold_start()
-        if self.direct:
+        if self.direct and hasattr(self.ext, "update_rho"):
             self.ext.update_rho(rho)
         else:
             self.prob.update_settings(rho=rho)
@@ -260,7 +258,8 @@ class _Solver:
 def _cycle_function(
     kin: Kinematics, n_hazards: int, n_active: int, active: np.ndarray, cfg: SafetyConfig, whole_stop: np.ndarray
 ):
-    """Everything the QP needs from (q, v_prev, v_nom, tool, hazards, d_min) in one compiled call: the
+    """Everything the QP needs from (q, v_prev, v_nom, tool, hazards, d_min, d_floor: the monitor's
+    thresholds now) in one compiled call: the
     active rows, normalized, with their barrier bounds in the QP's variables, the joint box, the cost
     vector, and for each row whether any velocity in the box could violate it (numpy on this machine
     costs ~2 us an operation; this graph replaces ~80 of them). `whole_stop`: positions in `active`
@@ -304,6 +303,8 @@ def _cycle_function(
     q1 = arm.q + dq * dt + 0.5 * ddq * dt * dt  # the setpoint one cycle on, acceleration held
     q_ahead = q1 + _stop_displacement(dq + ddq * dt, ddq, a_dm, j_dm)
     d_ahead, _ = at(q_ahead, arm.tool, hazards)
+    # Already below the monitor's threshold (d_ahead < d_floor) any creep at all fires, and so does a
+    # slowly receding stop end: the monitor would refuse it anyway.
     creep = (d_stop - d_ahead) * cfg.stop_creep_horizon_cycles > d_ahead - d_floor
     crossing = (d_ahead < d_min) * (d_stop >= d_min) + (d_ahead < d_floor + cfg.stop_lookahead_buffer_m) * creep
     losing = ca.sum1(crossing) if n_active else ca.DM(0)
@@ -547,6 +548,8 @@ class SafetyFilter:
         self._live = np.zeros(0, np.int64)
         self._slots = np.zeros(0, np.int64)
         self.last_iterations = 0
+        self.folds = 0
+        """QPs solved again with nearly opposite rows folded (`_fold_opposite_rows`), since setup."""
 
     def _assign_slots(self, live: np.ndarray) -> np.ndarray:
         """QP row of each live constraint. A constraint keeps its row while it stays live, so OSQP's
@@ -587,35 +590,39 @@ class SafetyFilter:
     def _fold_opposite_rows(
         self, live: np.ndarray, slots: np.ndarray, u_brake: np.ndarray, box_l: np.ndarray, box_u: np.ndarray
     ) -> bool:
-        """After a failed retry: each pair of the retry's live rows g_i u >= l_i, g_j u >= l_j that are nearly opposite
-        (g_i . g_j < -1 + OPPOSITE_ROWS_TOL) becomes g_i u = g_i u_b and (g_i + g_j) u >= (g_i + g_j) u_b,
-        with u_b braking. Braking meets both rows (the retry asks no more of any row), so that pair is
-        a subset of the two rows' set, holds u_b, and is well conditioned: g_i + g_j is nearly
-        orthogonal to g_i. Between two nearly opposite rows ADMM crawls along the sliver they leave
-        (a tool's stop passing its own line: the rows for the stop's end and for its closest point
-        pull opposite ways), and 20,000 iterations did not reach "solved". Changes the QP's rows in
-        place; True if any pair was folded (the caller restores the upper bounds)."""
+        """After a failed retry: a live row g_i u >= l_i nearly opposite to others g_k u >= l_k
+        (g_i . g_k < -1 + OPPOSITE_ROWS_TOL) is pinned, g_i u = g_i u_b with u_b braking, and each of
+        those others becomes (g_i + g_k) u >= (g_i + g_k) u_b. Braking meets every row (the retry asks
+        no more of any), so with g_i u fixed at g_i u_b each new row implies its old one: the set is a
+        subset of the rows' set, holds u_b, and is well conditioned (g_i + g_k is nearly orthogonal to
+        g_i). Between nearly opposite rows ADMM crawls along the sliver they leave (a tool's stop
+        passing its own line: the rows for the stop's end and for its closest point pull opposite
+        ways), and 20,000 iterations did not reach "solved". Changes the QP's rows in place; True if
+        any row was pinned (the caller restores the upper bounds)."""
         if live.size < 2 or np.any(u_brake < box_l) or np.any(u_brake > box_u):
             return False
         g = self._block[slots]
-        opposite = np.argwhere(np.triu(g @ g.T < -1.0 + OPPOSITE_ROWS_TOL, 1))
-        used: set[int] = set()
-        for i, j in opposite.tolist():
-            if i in used or j in used:
+        low = self._l[slots].copy()
+        meets = g @ u_brake >= low - 1e-9  # braking keeps the row (by construction; checked)
+        opposite = (g @ g.T < -1.0 + OPPOSITE_ROWS_TOL) & meets[:, None] & meets[None, :]
+        done = np.zeros(len(g), bool)
+        for i in range(len(g)):
+            others = np.flatnonzero(opposite[i] & ~done)
+            if done[i] or others.size == 0:
                 continue
-            li, lj = self._l[slots[i]], self._l[slots[j]]
-            if not (g[i] @ u_brake >= li - 1e-9 and g[j] @ u_brake >= lj - 1e-9):
-                continue  # braking must meet both, or the folded pair would not lie inside them
-            used.update((i, j))
-            e = g[i] + g[j]
-            e /= max(float(np.linalg.norm(e)), 1e-12)
-            si, sj = slots[i], slots[j]
-            self._block[sj] = e
-            self._l[si] = self._u[si] = float(g[i] @ u_brake)
-            self._l[sj] = float(e @ u_brake)
-        if used:
-            self._Ax[self._dense_idx] = self._block.T.ravel()
-        return bool(used)
+            done[i] = True
+            self._l[slots[i]] = self._u[slots[i]] = float(g[i] @ u_brake)
+            for k in others:
+                e = g[i] + g[k]
+                e /= max(float(np.linalg.norm(e)), 1e-12)
+                self._block[slots[k]] = e
+                self._l[slots[k]] = float(e @ u_brake)
+                done[k] = True
+        if not done.any():
+            return False
+        self._Ax[self._dense_idx] = self._block.T.ravel()
+        self.folds += 1
+        return True
 
     def reset(self) -> None:
         """Forget the warm start and the row slots (a new episode, or a re-arm): each run starts from

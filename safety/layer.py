@@ -150,11 +150,14 @@ class SafetyLayer:
                 # Out of a tight start the joints move in step: unsynchronized, each joint first moves at
                 # its own jerk limit, not along the command, and the ratcheted threshold of the row the
                 # start holds (`Monitor.rearm`) refused that onset, which held the arm at rest. The
-                # setpoint is checked as any other; a brake or a backup (below) follows the
-                # unsynchronized stop the monitor verified.
+                # look-ahead's stop cycles too (unsynchronized they turned an arm moving away back
+                # toward the post, refused; held-out paper episode 422). The setpoint is checked as any
+                # other; a brake or a backup (below) follows the unsynchronized stop the monitor verified.
                 self.smoother.synchronized = self.monitor.tight
-                status, sp = self.smoother.step(fr.command_rad_s)
-                self.smoother.synchronized = False
+                try:
+                    status, sp = self.smoother.step(fr.command_rad_s)
+                finally:
+                    self.smoother.synchronized = False
                 if status != SmoothStatus.OK:
                     self.brake("smoothing refused the command")
                 else:

@@ -327,10 +327,11 @@ class Monitor:
         return full
 
     def _raise_floor(self, closest: np.ndarray) -> None:
-        """An accepted setpoint raises each tight row's threshold toward d_min, never lower: to where
-        its verified stop comes closest (sampled), so no later stop comes closer than one already
-        verified. (The setpoint's own distance asked more: an unsynchronized stop curves, and stops
-        of an arm moving away dipped micrometres below it, refused.)"""
+        """An accepted setpoint raises each tight row's threshold toward d_min, never lower: to its
+        verified stop's closest sample less START_TOLERANCE_M, so no later stop comes closer than that,
+        and none below the start's distance less it. (The setpoint's own distance asked more: an
+        unsynchronized stop curves, and stops of an arm moving away dipped micrometres below it,
+        refused.)"""
         floor = np.maximum(self._floor, np.minimum(self._d_min, closest - START_TOLERANCE_M))
         self._tight = bool(np.any(floor < self._d_min))
         self._floor = floor

@@ -388,6 +388,7 @@ def test_a_qp_between_nearly_opposite_rows_is_solved():
         q, v_nom, v_prev, dq, ddq = c.reshape(5, 6)
         r = f.filter(q, v_nom, v_prev, dq, ddq)
         assert r.status != FilterStatus.FALLBACK, r.reason
+    assert f.folds >= 1  # solved with the pair folded, not by a retry that happened to converge
     # The last command keeps every row the retry asks for (what braking gives, at least).
     _, excess, rows, rhs, rhs_braking, box_l, box_u, *_ = f.cycle_terms(q, v_prev, v_nom, dq, ddq)
     u = (r.command_rad_s - v_prev) / (DDQ_MAX_RAD_S2 * f.cfg.cycle_s)
