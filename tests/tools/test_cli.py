@@ -127,6 +127,7 @@ def test_bench_all_runs_every_bench_and_writes_the_named_keys(tmp_path, capsys):
         "train": ("step_ms", "update_ms_median"),
         "replay": ("cases",),
     }
+    steals = []
     for bench, names in keys.items():
         doc = json.loads((tmp_path / f"{bench}.json").read_text())
         assert doc["bench"] == bench
@@ -134,7 +135,11 @@ def test_bench_all_runs_every_bench_and_writes_the_named_keys(tmp_path, capsys):
             assert doc[name], (bench, name)
         m = doc["machine"]
         assert isinstance(m["idle"], bool) and len(m["load_average_start"]) == len(m["load_average_end"]) == 3
-        assert 0.0 <= m["cpu_steal"] <= 1.0  # what the hypervisor took, beside what other processes used
+        # What the hypervisor took, beside what other processes used; unknown (None) for a bench over
+        # within one tick of the kernel's CPU-time counters (10 ms), as a quick replay bench can be.
+        assert m["cpu_steal"] is None or 0.0 <= m["cpu_steal"] <= 1.0
+        steals.append(m["cpu_steal"])
+    assert any(s is not None for s in steals)
 
 
 def test_generate_and_eval_take_a_start_kind(tmp_path, capsys):
