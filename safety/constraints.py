@@ -134,6 +134,8 @@ class ClearanceRows:
         self._hazards = table.ravel()
         pairs = self_pair_indices(tuple(c.name for c in kinematics.capsules))
         self.n_rows = N_CAPS * h + N_CAPS + len(pairs)
+        self.tool_off_conductor_m = contact_margin_m + position_uncertainty_m
+        """What the tool keeps from a conductor it must not touch (every one but its target)."""
         d_min = np.full(self.n_rows, NO_LIMIT)
         names = []
         hazard_names = [f"conductor {n}" for n in scene.conductor_names] + list(scene.obstacle_names)
@@ -146,7 +148,7 @@ class ClearanceRows:
                     if i < N_ARM:
                         d_min[r] = clearance_m
                     elif j != target_conductor:
-                        d_min[r] = contact_margin_m + position_uncertainty_m
+                        d_min[r] = self.tool_off_conductor_m
                     elif kinematics.tool_params[0] > 0:
                         # The tool may touch its conductor but not push into it: a blocked tool with
                         # its setpoints running on makes the drives wrench the arm (seen in
@@ -166,8 +168,6 @@ class ClearanceRows:
             if j < N_ARM or kinematics.tool_params[0] > 0:
                 d_min[N_CAPS * h + N_CAPS + k] = own
         self.d_min = d_min
-        self.tool_off_conductor_m = contact_margin_m + position_uncertainty_m
-        """What the tool keeps from a conductor it must not touch (every one but its target)."""
         self.target_row = (
             (N_CAPS - 1) * h + target_conductor if 0 <= target_conductor < nc and kinematics.tool_params[0] > 0 else -1
         )

@@ -1,6 +1,3 @@
-import json
-from pathlib import Path
-
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -14,6 +11,8 @@ from hotstick.core.smoothing import JerkLimitedSmoother, Setpoint
 from hotstick.safety.filter import FilterStatus, SafetyConfig, SafetyFilter
 from hotstick.safety.layer import SafetyLayer
 from hotstick.sim.episodes import default_scenario
+
+from .held_out import HERE, held_out_scene, stored_starts
 
 SC = default_scenario("liveline")
 KIN = Kinematics(RobotDescription(tool=SC.tool))
@@ -298,7 +297,7 @@ def test_the_tool_keeps_off_non_target_conductors_by_their_position_uncertainty_
         assert watched.d_min[tool + j] == pytest.approx(cfg.tracking_error_m)
 
 
-TIGHT_STARTS = json.loads(Path(__file__).with_name("tight_starts.json").read_text())["starts"]
+TIGHT_STARTS = stored_starts("tight_starts")
 
 
 @pytest.mark.parametrize("case", TIGHT_STARTS, ids=lambda c: f"episode{c['episode']}")
@@ -307,17 +306,7 @@ def test_an_arm_started_beside_a_post_gets_going(case):
     # look-ahead's buffer of it). The layer held both at rest for the whole episode: each joint's
     # jerk-limited onset, not along the command, crept the stop end inward by micrometres, and the
     # look-ahead (and, inside the threshold, the ratcheted floor) answered with stop cycles.
-    from hotstick.core.scenario import parse_scenario
-
-    sc = parse_scenario(case["scenario"])
-    kin = Kinematics(RobotDescription(tool=sc.tool))
-    layer = SafetyLayer(
-        kin,
-        SceneGeometry.from_scenario(sc),
-        position_uncertainty_m=sc.position_uncertainty_m,
-        target_conductor=case["target_conductor"],
-        config=TEST_CFG,
-    )
+    layer = held_out_scene(case["scenario"], case["target_conductor"]).layer(TEST_CFG)
     q0 = np.array(case["q0_rad"])
     rows = layer.monitor.rows
     hazard = np.flatnonzero(rows.active & rows.is_hazard_row)
@@ -340,19 +329,10 @@ def test_an_episode_after_a_rearm_does_not_depend_on_what_ran_before():
     # OSQP adapts its step size as it solves and keeps it: without resetting it at a re-arm, an
     # evaluation episode's outcome depended on the episodes run before it in the same process.
     case = TIGHT_STARTS[1]
-    from hotstick.core.scenario import parse_scenario
-
-    sc = parse_scenario(case["scenario"])
-    kin = Kinematics(RobotDescription(tool=sc.tool))
+    scene = held_out_scene(case["scenario"], case["target_conductor"])
 
     def make() -> SafetyLayer:
-        return SafetyLayer(
-            kin,
-            SceneGeometry.from_scenario(sc),
-            position_uncertainty_m=sc.position_uncertainty_m,
-            target_conductor=case["target_conductor"],
-            config=TEST_CFG,
-        )
+        return scene.layer(TEST_CFG)
 
     def run(layer: SafetyLayer, q0: np.ndarray, commands: np.ndarray) -> np.ndarray:
         layer.rearm(q0)
@@ -372,17 +352,8 @@ def test_a_qp_between_nearly_opposite_rows_is_solved():
     # re-arm on): the tool's stop passes its own line, the rows for the stop's end and for its closest
     # point are nearly opposite, and only a sliver around braking is feasible. ADMM ran to its
     # iteration limit at the last cycle (20,000 iterations did not do); the retry folds the pair.
-    from hotstick.core.scenario import parse_scenario
-
-    case = np.load(Path(__file__).with_name("opposite_rows.npz"))
-    sc = parse_scenario(json.loads(str(case["scenario"])))
-    f = SafetyFilter(
-        Kinematics(RobotDescription(tool=sc.tool)),
-        SceneGeometry.from_scenario(sc),
-        position_uncertainty_m=sc.position_uncertainty_m,
-        target_conductor=int(case["target_conductor"]),
-        config=SafetyConfig(),
-    )
+    case = np.load(HERE / "opposite_rows.npz")
+    f = held_out_scene(str(case["scenario"]), case["target_conductor"]).filter(SafetyConfig())
     f.reset()
     for c in case["cycles"]:
         q, v_nom, v_prev, dq, ddq = c.reshape(5, 6)

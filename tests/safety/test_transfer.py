@@ -1,8 +1,6 @@
 """The planned transfer from a start outside the ready envelope: refusals, the plan, its following."""
 
 import itertools
-import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,6 +24,8 @@ from hotstick.safety.transfer import (
 )
 from hotstick.sim.episodes import default_scenario
 from hotstick.sim.families import EpisodeSampler
+
+from .held_out import held_out_scene, stored_starts
 
 SCENARIO = default_scenario("liveline")
 
@@ -186,7 +186,7 @@ def test_where_no_path_keeps_the_full_extra_a_narrower_one_the_filter_allows_is_
             assert np.all(distances(a + f * (b - a)) >= need - 1e-9)
 
 
-STOWED = json.loads(Path(__file__).with_name("stowed_starts.json").read_text())["starts"]
+STOWED = stored_starts("stowed_starts")
 
 
 @pytest.mark.parametrize("case", STOWED, ids=lambda c: f"episode{c['episode']}")
@@ -195,13 +195,8 @@ def test_a_transfer_keeps_the_tool_off_its_target_line(case):
     # for the tool's own line, laid the tool on it between checks; the line held it there, the
     # follower pressed on, and the episode ran out. A transfer keeps the tool off its target as off
     # any other conductor.
-    from hotstick.core.scenario import parse_scenario
-
-    sc = parse_scenario(case["scenario"])
-    kin = Kinematics(RobotDescription(tool=sc.tool))
-    rows = filter_rows(
-        kin, SceneGeometry.from_scenario(sc), sc.position_uncertainty_m, case["target_conductor"], SafetyConfig()
-    )
+    h = held_out_scene(case["scenario"], case["target_conductor"])
+    rows = filter_rows(h.kinematics, h.scene, h.scenario.position_uncertainty_m, h.target_conductor, SafetyConfig())
     plan = JointSpacePlanner(rows).plan(np.array(case["q0_rad"]))
     assert plan.status == PlanStatus.OK
     assert rows.target_row >= 0 and rows.tool_off_conductor_m > rows.d_min[rows.target_row]
