@@ -81,15 +81,17 @@ def _dot(u, v):
     return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
 
 
-def closest_parameters(ops, p1, d1, p2, d2):
+def closest_parameters(ops, p1, d1, p2, d2, r=None):
     """Parameters (s, t) in [0, 1] of the closest points p1 + s d1 and p2 + t d2 of two segments.
 
     After Ericson, Real-Time Collision Detection, 5.1.9, written without branches so that it runs on
     whole arrays at once (numpy) and builds a differentiable expression graph (CasADi) alike. `ops`
     supplies where/maximum/clip01; points and directions are 3-tuples of components. Parallel and
-    zero-length segments are handled: a zero-length segment acts as a point.
+    zero-length segments are handled: a zero-length segment acts as a point. `r`: p1 - p2 if the
+    caller has it (a CasADi graph that simplified it symbolically gives the same bits from it).
     """
-    r = (p1[0] - p2[0], p1[1] - p2[1], p1[2] - p2[2])
+    if r is None:
+        r = (p1[0] - p2[0], p1[1] - p2[1], p1[2] - p2[2])
     a, e, f = _dot(d1, d1), _dot(d2, d2), _dot(d2, r)
     c, b = _dot(d1, r), _dot(d1, d2)
     denom = a * e - b * b

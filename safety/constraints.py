@@ -31,51 +31,91 @@ NO_LIMIT = -1e9  # d_min of a row that constrains nothing (OSQP takes it as -inf
 _cache: dict[tuple, CompiledFunction] = {}
 
 
-def _closest(a0: ca.SX, d1: ca.SX, b0: ca.SX, d2: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
-    """Closest-point parameters of two segments (start, direction), their difference vector and its norm."""
-    s_, t_ = closest_parameters(CasadiOps, *(tuple(v[k] for k in range(3)) for v in (a0, d1, b0, d2)))
+def _closest(a0: ca.SX, d1: ca.SX, b0: ca.SX, d2: ca.SX, r: ca.SX | None = None) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX]:
+    """Closest-point parameters of two segments (start, direction), their difference vector and its
+    norm (`r`: a0 - b0, if the caller has it)."""
+    comps = [tuple(v[k] for k in range(3)) for v in (a0, d1, b0, d2)]
+    s_, t_ = closest_parameters(CasadiOps, *comps, r=None if r is None else tuple(r[k] for k in range(3)))
     diff = a0 + s_ * d1 - (b0 + t_ * d2)
     # The tiny term keeps the gradient finite when the segments touch.
     return s_, t_, diff, ca.sqrt(ca.sumsqr(diff) + 1e-18)
 
 
+def hazard_row(a0: ca.SX, d1: ca.SX, j0: ca.SX, j1: ca.SX, hazard: ca.SX, radius) -> tuple[ca.SX, ca.SX]:
+    """One capsule (start a0, direction d1 = a1 - a0, the ends' Jacobians j0, j1, 3 x 6 each) against
+    one hazard (segment start, end, radius: 7): the distance beyond both radii and its gradient (6 x 1).
+    The direction is an input because a graph of the arm simplifies a1 - a0 symbolically (the tool's
+    a1 is a0 plus its axis times its length), which rounds differently from the subtraction.
+
+    The gradient of a capsule distance is n' ((1 - s) J_a0 + s J_a1) (n the unit vector between the
+    closest points, s the closest point's parameter): exact wherever the distance is differentiable,
+    and ~5x cheaper to evaluate than differentiating through the closest-point computation."""
+    p2, d2 = hazard[0:3], hazard[3:6] - hazard[0:3]
+    s_, _, diff, norm = _closest(a0, d1, p2, d2)
+    n = diff / norm
+    return norm - radius - hazard[6], ((1 - s_) * (n.T @ j0) + s_ * (n.T @ j1)).T
+
+
+def ground_row(z0: ca.SX, z1: ca.SX, jz0: ca.SX, jz1: ca.SX, radius) -> tuple[ca.SX, ca.SX]:
+    """One capsule's height above the ground (z = 0) beyond its radius, from its end points' heights
+    and their gradients (1 x 6), and its gradient."""
+    low = ca.if_else(z0 <= z1, 0.0, 1.0)  # which end is lower
+    return ca.fmin(z0, z1) - radius, ((1 - low) * jz0 + low * jz1).T
+
+
+def self_row(
+    a: tuple[ca.SX, ca.SX, ca.SX, ca.SX],
+    b: tuple[ca.SX, ca.SX, ca.SX, ca.SX],
+    radius_a,
+    radius_b,
+    r: ca.SX | None = None,
+) -> tuple[ca.SX, ca.SX]:
+    """Two of the arm's own capsules, each (start, direction, the ends' Jacobians) as in `hazard_row`:
+    their distance beyond both radii and its gradient (both capsules move); `r`: a0 - b0, if known."""
+    a0, d1, ja0, ja1 = a
+    b0, d2, jb0, jb1 = b
+    s_, t_, diff, norm = _closest(a0, d1, b0, d2, r)
+    n = diff / norm
+    jac_a = (1 - s_) * ja0 + s_ * ja1
+    jac_b = (1 - t_) * jb0 + t_ * jb1
+    return norm - radius_a - radius_b, (n.T @ (jac_a - jac_b)).T
+
+
+def capsule_ends(arm: SymbolicArm) -> list[tuple[ca.SX, ca.SX, ca.SX, ca.SX]]:
+    """Per capsule: its end points (3 x 1) and their Jacobians (3 x 6), as expressions of arm.q."""
+    pts = arm.points
+    out = []
+    for i in range(len(arm.radii)):
+        a0, a1 = pts[2 * i, :].T, pts[2 * i + 1, :].T
+        out.append((a0, a1, ca.jacobian(a0, arm.q), ca.jacobian(a1, arm.q)))
+    return out
+
+
 def rows_sx(
     arm: SymbolicArm, hazards: ca.SX, arm_capsule_names: tuple[str, ...] = ()
 ) -> tuple[list[ca.SX], list[ca.SX]]:
-    """Row distances and their gradients (6 x 1 each) as expressions of arm.q, arm.tool, hazards.
-
-    The gradient of a capsule distance is n' ((1 - s) J_a0 + s J_a1) (n the unit vector between the
-    closest points, s the closest point's parameter, J the end points' Jacobians): exact wherever the
-    distance is differentiable, and ~5x cheaper to evaluate than differentiating through the
-    closest-point computation."""
+    """Row distances and their gradients (6 x 1 each) as expressions of arm.q, arm.tool, hazards, in
+    the rows' order: each capsule against each hazard, each capsule to the ground, the self pairs."""
     n_hazards = hazards.shape[0]
     arm_capsule_names = arm_capsule_names or CAPSULE_NAMES
-    pts = arm.points
+    ends = capsule_ends(arm)
     rows, grads = [], []
     for i, radius in enumerate(arm.radii):
-        a0, a1 = pts[2 * i, :].T, pts[2 * i + 1, :].T
-        j0, j1 = ca.jacobian(a0, arm.q), ca.jacobian(a1, arm.q)
-        d1 = a1 - a0
+        a0, a1, j0, j1 = ends[i]
         for j in range(n_hazards):
-            h = hazards[j, :].T
-            p2, d2 = h[0:3], h[3:6] - h[0:3]
-            s_, _, diff, norm = _closest(a0, d1, p2, d2)
-            rows.append(norm - radius - h[6])
-            n = diff / norm
-            grads.append(((1 - s_) * (n.T @ j0) + s_ * (n.T @ j1)).T)
+            d, g = hazard_row(a0, a1 - a0, j0, j1, hazards[j, :].T, radius)
+            rows.append(d)
+            grads.append(g)
     for i, radius in enumerate(arm.radii):
-        a0, a1 = pts[2 * i, :].T, pts[2 * i + 1, :].T
-        low = ca.if_else(a0[2] <= a1[2], 0.0, 1.0)  # which end is lower
-        rows.append(ca.fmin(a0[2], a1[2]) - radius)
-        grads.append(((1 - low) * ca.jacobian(a0[2], arm.q) + low * ca.jacobian(a1[2], arm.q)).T)
+        a0, a1 = ends[i][0], ends[i][1]
+        d, g = ground_row(a0[2], a1[2], ca.jacobian(a0[2], arm.q), ca.jacobian(a1[2], arm.q), radius)
+        rows.append(d)
+        grads.append(g)
     for i, j in self_pair_indices(arm_capsule_names):
-        a0, a1, b0, b1 = pts[2 * i, :].T, pts[2 * i + 1, :].T, pts[2 * j, :].T, pts[2 * j + 1, :].T
-        s_, t_, diff, norm = _closest(a0, a1 - a0, b0, b1 - b0)
-        rows.append(norm - arm.radii[i] - arm.radii[j])
-        n = diff / norm
-        jac_a = (1 - s_) * ca.jacobian(a0, arm.q) + s_ * ca.jacobian(a1, arm.q)
-        jac_b = (1 - t_) * ca.jacobian(b0, arm.q) + t_ * ca.jacobian(b1, arm.q)
-        grads.append((n.T @ (jac_a - jac_b)).T)  # both capsules move
+        (a0, a1, ja0, ja1), (b0, b1, jb0, jb1) = ends[i], ends[j]
+        d, g = self_row((a0, a1 - a0, ja0, ja1), (b0, b1 - b0, jb0, jb1), arm.radii[i], arm.radii[j])
+        rows.append(d)
+        grads.append(g)
     return rows, grads
 
 

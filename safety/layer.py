@@ -77,6 +77,7 @@ class SafetyLayer:
             target_conductor=target_conductor,
             cycle_s=cfg.cycle_s,
             tracking_error_m=cfg.tracking_error_m,
+            broad_phase=cfg.broad_phase,
         )
         self.braking = True
         self.cause = "not armed"

@@ -31,17 +31,15 @@ from hotstick.core.kinematics import Kinematics
 from hotstick.core.robot import (
     DDDQ_MAX_RAD_S3,
     DDQ_MAX_RAD_S2,
-    DH_A_M,
-    DH_D_M,
     DQ_MAX_RAD_S,
     N_JOINTS,
     Q_MAX_RAD,
     Q_MIN_RAD,
-    Capsule,
 )
 from hotstick.core.scene import SceneGeometry
 from hotstick.core.smoothing import Setpoint
 from hotstick.safety.constraints import ClearanceRows, rows_sx
+from hotstick.safety.stop_check import capsule_reach_m, stop_check_function
 
 _TOL = 1e-6
 START_TOLERANCE_M = 1e-4
@@ -84,30 +82,6 @@ def monitor_rows(
     )
 
 
-def capsule_reach_m(capsules: tuple[Capsule, ...]) -> np.ndarray:
-    """(n_capsules, 6): an upper bound, over all configurations, on the distance of any point of each
-    capsule from the axis of each joint (0 where the joint does not move it). Joint j turns DH frames
-    j+1.. about the z axis through frame j's origin; a point fixed in frame f lies within the DH
-    links' translations (|(d_i, a_i)| for i = j..f-1) plus its offset in frame f of that origin."""
-    link = np.hypot(DH_D_M, DH_A_M)
-    reach = np.zeros((len(capsules), N_JOINTS))
-    for c, cap in enumerate(capsules):
-        offset = max(float(np.linalg.norm(cap.point_a_m)), float(np.linalg.norm(cap.point_b_m)))
-        for j in range(cap.frame):
-            reach[c, j] = float(link[j : cap.frame].sum()) + offset
-    return reach
-
-
-def joint_travel_bound(v0, v1, dt, a, fabs=np.abs, fmin=np.minimum, fmax=np.maximum):
-    """The largest distance each joint can travel in dt, from speed |v0| to |v1|, with |acceleration|
-    <= a: the integral of the highest |v| those allow (it rises at a from both ends to a peak).
-    Elementwise; numpy by default, CasADi with its fabs, fmin and fmax."""
-    u0, u1 = fabs(v0), fabs(v1)
-    t_peak = fmin(fmax((u1 - u0 + a * dt) / (2 * a), 0.0), dt)
-    peak = u0 + a * t_peak
-    return 0.5 * (t_peak * (u0 + peak) + (dt - t_peak) * (peak + u1))
-
-
 class Monitor:
     """Allocated once; `check` each cycle."""
 
@@ -121,7 +95,10 @@ class Monitor:
         cycle_s: float,
         tracking_error_m: float,
         stop_samples: int = 6,
+        broad_phase: bool = True,
     ) -> None:
+        """`broad_phase`: rows that cannot matter to a check are not evaluated at its samples
+        (`safety.stop_check`; the same results as with every row evaluated)."""
         self.cycle_s = cycle_s
         self._kin = kinematics
         self.rows = monitor_rows(
@@ -141,58 +118,28 @@ class Monitor:
             "m1", [arm.q, arm.tool, ca.reshape(hazards.T, -1, 1)], [ca.vertcat(*[rows[i] for i in active])]
         )
         n = stop_samples + 1  # the setpoint and the samples of its stop
-        qs, vs = ca.MX.sym("qs", N_JOINTS, n), ca.MX.sym("vs", N_JOINTS, n)
-        a0 = ca.MX.sym("a0", N_JOINTS)  # the setpoint's acceleration
-        dt = ca.MX.sym("dt")  # time between stop samples
-        tool, haz = ca.MX.sym("tool", 2), ca.MX.sym("haz", h * 7)
-        floor = ca.MX.sym("floor", len(active))  # each row's threshold: d_min, or lower from a tight start
-        # A loop over one compiled copy of the rows (map), not n inlined copies: small code, fast build.
-        d = one.map(n, "serial")(qs, ca.repmat(tool, 1, n), ca.repmat(haz, 1, n))
-        slack = d - ca.repmat(floor, 1, n)  # (rows, samples)
-        # Between samples (module docstring): each row's slack stays >= (s0 + s1 - L) / 2, with L its
-        # capsules' reach times each joint's largest travel over the interval.
-        acc = ca.repmat(ca.DM(DDQ_MAX_RAD_S2 * (1 + 1e-3)), 1, n - 1)
-        travel = joint_travel_bound(vs[:, :-1], vs[:, 1:], dt, acc, ca.fabs, ca.fmin, ca.fmax)
-        # No joint is faster anywhere in a stop than |v0| + a0^2 / (2 j) (an acceleration still
-        # pushing on ramps down at the jerk limit first; a braking one only slows it): a joint at
-        # rest does not move at all, however long the interval.
-        top = ca.fabs(vs[:, 0]) + a0 * a0 / (2 * ca.DM(DDDQ_MAX_RAD_S3 * (1 - 1e-3)))
-        travel = ca.fmin(travel, dt * ca.repmat(top, 1, n - 1))
-        # Only rows to conductors and obstacles, the thin hazards a stop can pass through between
-        # samples. The ground and the arm's own links (>= 4.6 cm radius) are left to the samples: the
-        # capsule-wide bound is loose there (a tool swung at speed beside the forearm was refused for
-        # its tip's travel, though only its base passes the forearm); nothing passes through the
-        # ground, and a swung point dips below the chord between samples only by the sagitta L^2/8R
-        # (~1.4 mm for the tool's tip 125 mm apart on a 1.4 m radius).
-        swept = [k for k, r in enumerate(active) if self.rows.is_hazard_row[r]]
-        row_reach = ca.DM(self.rows.row_capsules[active[swept]] @ capsule_reach_m(kinematics.capsules))
-        s_swept = slack[swept, :]
-        between = 0.5 * (s_swept[:, :-1] + s_swept[:, 1:] - row_reach @ travel)
-        # The joints' room to their position limits at every sample, in the same call.
-        room = ca.fmin(qs - ca.repmat(ca.DM(Q_MIN_RAD), 1, n), ca.repmat(ca.DM(Q_MAX_RAD), 1, n) - qs)
-        at_samples = ca.mmin(slack) if len(active) else ca.MX(np.inf)
-        inf = ca.MX(np.inf)
-        per_interval = ca.vertcat(*[ca.mmin(between[:, k]) if swept else inf for k in range(n - 1)])
-        closest = d[:, 0]  # each row's closest sample of the setpoint and its stop
-        for k in range(1, n):
-            closest = ca.fmin(closest, d[:, k])
-        fn = ca.Function(
-            f"hs_monitor_swept_{h}h_{len(active)}r_{n}s",
-            [qs, vs, a0, dt, tool, haz, floor],
-            [at_samples, per_interval, ca.mmin(room), closest],
-        )
+        # Only rows to conductors and obstacles are bounded between samples, the thin hazards a stop
+        # can pass through. The ground and the arm's own links (>= 4.6 cm radius) are left to the
+        # samples: the capsule-wide bound is loose there (a tool swung at speed beside the forearm was
+        # refused for its tip's travel, though only its base passes the forearm); nothing passes
+        # through the ground, and a swung point dips below the chord between samples only by the
+        # sagitta L^2/8R (~1.4 mm for the tool's tip 125 mm apart on a 1.4 m radius).
+        fn = stop_check_function(kinematics, h, self.rows, active, n, broad_phase=broad_phase)
         self._fn = CompiledFunction(fn)
         self._rows_at = one  # uncompiled: for a re-arm's distances
         self._active = active
         self._d_min = self.rows.d_min[active]
         self._floor = self._d_min.copy()
         self._tight = False
+        self._rows_evaluated = 0
         self._refused_stop: float | None = None
         """The duration of the last check's stop when it was refused on clearance (see explain_refusal)."""
         self._fn.bind(6, self._floor)
         table = np.concatenate([scene.hazard_segments_m.reshape(-1, 6), scene.hazard_radii_m[:, None]], axis=1)
         self._fn.bind(4, kinematics.tool_params)
         self._fn.bind(5, table.ravel())
+        self._fn.bind(7, self._d_min)
+        self._fn.bind(8, self.rows.row_capsules[active] @ capsule_reach_m(kinematics.capsules))
         self._tool, self._table = np.asarray(kinematics.tool_params, float), table.ravel()
         self._samples = stop_samples
         self._fractions = (np.arange(stop_samples) + 1.0) / stop_samples
@@ -234,7 +181,7 @@ class Monitor:
             self._sub_qs[i], self._sub_vs[i], acc = at(t0 + i * step)
             if i == 0:
                 a0 = np.asarray(acc)  # the rest of a stop is the stop from this state
-        at_samples, between, room, _ = self._fn.call_free(
+        at_samples, between, room, _, _ = self._fn.call_free(
             (0, 1, 2, 3), self._sub_qs.ravel(), self._sub_vs.ravel(), a0, step
         )
         if not room[0] >= 0.0:
@@ -279,9 +226,10 @@ class Monitor:
         at = self._traj.at_time
         for k, f in enumerate(self._fractions, start=1):
             self._qs[k], self._vs[k], _ = at(duration * f)
-        at_samples, between, room, closest = self._fn.call_free(
+        at_samples, between, room, closest, evaluated = self._fn.call_free(
             (0, 1, 2, 3), self._qs.ravel(), self._vs.ravel(), ddq, duration / self._samples
         )
+        self._rows_evaluated = int(evaluated[0])
         if room[0] < 0.0:
             return MonitorResult(False, "joint position limit while stopping", float("nan"), duration)
         # An interval whose bound fails is sampled again, finer (the bound is loose where a long tool
@@ -313,6 +261,12 @@ class Monitor:
         self._floor = np.minimum(self._d_min, d - START_TOLERANCE_M)
         self._tight = bool(np.any(self._floor < self._d_min))
         self._fn.bind(6, self._floor)
+
+    @property
+    def rows_evaluated(self) -> int:
+        """Rows the last check evaluated at its stop's samples (the rest were bounded away from
+        mattering; refined intervals not counted)."""
+        return self._rows_evaluated
 
     @property
     def tight(self) -> bool:

@@ -11,6 +11,8 @@ timed on the same cycles in one process:
     smoothing     one Ruckig step (JerkLimitedSmoother.step)
     monitor       the setpoint and its jerk-limited stop checked (Monitor.check)
     whole layer   filter + smoothing + monitor (SafetyLayer.step)
+    every row     the same layer with `SafetyConfig.broad_phase` off (every clearance row evaluated),
+                  cycle by cycle alternating with the one above: the peer of the broad phase
     policy        OnnxPolicy.infer of the default-size actor, for comparison
 
 Reported: median, p99 and max in microseconds, OSQP iterations, how often the filter fell back, and
@@ -46,7 +48,8 @@ def _stats(t: np.ndarray) -> str:
 
 
 def _record(episodes: int, seconds: float):
-    """Per episode: the layer's scene and start, and each cycle's (q, v_nom, v_prev, dq, ddq)."""
+    """Per episode: the layer, its start, each cycle's (q, v_nom, v_prev, dq, ddq), and the same
+    layer with every row evaluated."""
     from hotstick.core.robot import N_JOINTS
     from hotstick.harness.adversaries import LayerPerScene, drive_to_setpoint, nominal_policy
     from hotstick.safety.filter import SafetyConfig
@@ -55,6 +58,7 @@ def _record(episodes: int, seconds: float):
 
     env = make_env(FamilyEpisodes("liveline"), TaskConfig(), seed=7)
     layers = LayerPerScene(SafetyConfig())
+    peers = LayerPerScene(SafetyConfig(broad_phase=False))
     rng = np.random.default_rng(7)
     runs = []
     for e in range(episodes):
@@ -77,7 +81,7 @@ def _record(episodes: int, seconds: float):
             drive_to_setpoint(physics, r.setpoint)
             if layer.braking:
                 break
-        runs.append((layer, q0, cycles))
+        runs.append((layer, q0, cycles, peers(task)))
     return runs
 
 
@@ -114,9 +118,9 @@ def _replay(runs, scheduling: str) -> dict:
     from hotstick.learn.networks import Actor
     from hotstick.safety.filter import FilterStatus
 
-    n_cycles = sum(len(c) for _, _, c in runs)
-    cons, filt, smooth, mon, lay, iters, fallbacks = [], [], [], [], [], [], 0
-    for layer, q0, cycles in runs:
+    n_cycles = sum(len(c) for _, _, c, _ in runs)
+    cons, filt, smooth, mon, lay, every, iters, fallbacks = [], [], [], [], [], [], [], 0
+    for layer, q0, cycles, peer in runs:
         f = layer.filter
         f.reset()
         for q, v_nom, v_prev, dq, ddq in cycles:
@@ -130,12 +134,18 @@ def _replay(runs, scheduling: str) -> dict:
             _idle()
             iters.append(f.last_iterations)
             fallbacks += r.status == FilterStatus.FALLBACK
-        # The whole layer, and its smoothing and monitor, on the recorded nominal sequence.
+        # The whole layer, and its smoothing and monitor, on the recorded nominal sequence; the peer
+        # (every row evaluated) on the same cycles, alternating, so machine noise hits both alike.
         layer.rearm(q0)
+        peer.rearm(q0)
         for _, v_nom, _, _, _ in cycles:
             t0 = time.perf_counter()
             layer.step(v_nom)
-            lay.append(time.perf_counter() - t0)
+            t1 = time.perf_counter()
+            _idle()
+            peer.step(v_nom)
+            every.append(time.perf_counter() - t1)
+            lay.append(t1 - t0)
             _idle()
         layer.rearm(q0)
         for _, v_nom, _, _, _ in cycles:
@@ -163,12 +173,14 @@ def _replay(runs, scheduling: str) -> dict:
             pol.append(time.perf_counter() - t0)
             _idle()
 
-    us = {k: np.array(v) * 1e6 for k, v in (("c", cons), ("f", filt), ("s", smooth), ("m", mon), ("l", lay))}
+    us = {
+        k: np.array(v) * 1e6 for k, v in (("c", cons), ("f", filt), ("s", smooth), ("m", mon), ("l", lay), ("e", every))
+    }
     pol_us = np.array(pol) * 1e6
     print(f"{n_cycles} cycles recorded from {len(runs)} liveline episodes (greedy and random nominal policies)")
     print(f"timed under {scheduling}")
     print(f"{'stage':<13}{'median us':>9}{'p99 us':>9}{'max us':>9}")
-    names = ("constraints", "filter (QP)", "smoothing", "monitor", "whole layer")
+    names = ("constraints", "filter (QP)", "smoothing", "monitor", "whole layer", "every row")
     for name, t in zip(names, us.values(), strict=True):
         print(f"{name:<13}{_stats(t)}")
     print(f"{'policy':<13}{_stats(pol_us)}")
@@ -176,6 +188,10 @@ def _replay(runs, scheduling: str) -> dict:
     print(
         f"OSQP iterations median {np.median(it):.0f}, p99 {np.percentile(it, 99):.0f}, max {it.max()}; "
         f"filter fell back on {100 * fallbacks / max(1, len(iters)):.2f} % of cycles"
+    )
+    print(
+        f"whole layer / every row evaluated: median {np.median(us['l']) / np.median(us['e']):.2f}x, "
+        f"p99 {np.percentile(us['l'], 99) / np.percentile(us['e'], 99):.2f}x"
     )
     print(
         f"whole layer / policy: median {np.median(us['l']) / np.median(pol_us):.1f}x, "
@@ -188,6 +204,8 @@ def _replay(runs, scheduling: str) -> dict:
         "layer_us_median": float(np.median(us["l"])),
         "layer_us_p99": float(np.percentile(us["l"], 99)),
         "layer_us_max": float(us["l"].max()),
+        "every_row_layer_us_median": float(np.median(us["e"])),
+        "every_row_layer_us_p99": float(np.percentile(us["e"], 99)),
         "policy_us_median": float(np.median(pol_us)),
         "osqp_iterations_p99": float(np.percentile(it, 99)),
         "filter_fallback_rate": fallbacks / max(1, len(iters)),

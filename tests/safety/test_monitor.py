@@ -10,7 +10,8 @@ from hotstick.core.kinematics import Kinematics
 from hotstick.core.robot import HOME_Q_RAD, N_JOINTS, RobotDescription, ToolSpec
 from hotstick.core.scene import SceneGeometry
 from hotstick.core.smoothing import Setpoint
-from hotstick.safety.monitor import Monitor, capsule_reach_m, joint_travel_bound
+from hotstick.safety.monitor import Monitor
+from hotstick.safety.stop_check import capsule_reach_m, joint_travel_bound
 
 TOOL = ToolSpec(length_m=1.2, radius_m=0.03)
 KIN = Kinematics(RobotDescription(tool=TOOL))

@@ -216,14 +216,14 @@ def test_a_joint_accelerating_toward_its_limit_brakes_in_time():
 
 
 def test_the_filters_stop_displacement_matches_ruckigs_stop():
-    # The stop barrier and the look-ahead place the stop's end with `_stop_displacement`; the monitor
+    # The stop barrier and the look-ahead place the stop's end with `stop_displacement`; the monitor
     # checks Ruckig's true jerk-limited stop. Short of it, setpoints the filter passes are refused;
     # long of it (the estimate before, for a joint already braking: up to 0.15 rad), the filter
     # guards a pose the arm never reaches. Half the states are slow, where over-braking is common.
     import casadi as ca
     import ruckig
 
-    from hotstick.safety.filter import _stop_displacement
+    from hotstick.safety.cycle_terms import stop_displacement
 
     otg, inp, tr = ruckig.Ruckig(6), ruckig.InputParameter(6), ruckig.Trajectory(6)
     inp.control_interface = ruckig.ControlInterface.Velocity
@@ -238,7 +238,7 @@ def test_the_filters_stop_displacement_matches_ruckigs_stop():
         inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0] * 6, dq.tolist(), ddq.tolist()
         otg.calculate(inp, tr)
         end = np.array(tr.at_time(tr.duration)[0])
-        est = np.array(_stop_displacement(ca.DM(dq), ca.DM(ddq), ca.DM(DDQ_MAX_RAD_S2), ca.DM(DDDQ_MAX_RAD_S3)))
+        est = np.array(stop_displacement(ca.DM(dq), ca.DM(ddq), ca.DM(DDQ_MAX_RAD_S2), ca.DM(DDDQ_MAX_RAD_S3)))
         np.testing.assert_allclose(est.ravel(), end, atol=1e-9)
 
 
