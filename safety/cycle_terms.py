@@ -15,8 +15,10 @@ Two builds of the same quantities:
   cannot bind (both barrier rows' `excess` <= 0), cannot trip the stop look-ahead and is not flat
   and unsatisfiable is not evaluated further: its barrier rows are marked unable to bind (excess -1)
   with zero coefficients. Every other row runs the reference's arithmetic (a conditional call in the
-  generated C), so the filter's QP, commands and flags are the reference's; only the QP rows of rows
-  that cannot bind, which the filter never reads, differ. On the bench's liveline cycles about 40 % of
+  generated C), so the filter's QP, commands and flags are the reference's; what differs is only
+  what the filter never reads: the excess, QP rows and right-hand sides of rows that cannot bind (by
+  value, not by sign), the value of the finiteness sum (not whether it is finite) and the count of rows
+  evaluated. On the bench's liveline cycles about 40 % of
   the ~84 rows are evaluated in full.
 
 Both evaluate each row from its capsules' end points, their differences and Jacobians as values
@@ -381,8 +383,11 @@ def cycle_function(
       exceeds what any v in the box can take from it;
     - look-ahead: d - reach |q_ahead - q| >= max(d_min, d_floor + buffer): the stop end one cycle on
       keeps both the row and the buffer above the monitor's threshold, so it cannot fire.
-    A skipped row's slack stays above the margin, so neither barrier row is flat and unsatisfiable.
-    Non-finite inputs fail every test, so every row is then evaluated as in the reference."""
+    Nor can a skipped row be flat and unsatisfiable (the uncorrectable flag): its stop row's
+    right-hand side is at most d_min - d_stop < 0, its rate row's at most -gamma s + |g| |v_prev|, and a
+    flat row's |g| is below 1e-9 / (a dt). With non-finite inputs the outputs agree too (fmin and fmax
+    drop NaN in C, so some tests can still pass; the finiteness sum is non-finite in both). `reach` and
+    the bound tool must describe the same tool (both come from one `Kinematics`)."""
     arm = kin.symbolic
     n_caps = len(arm.radii)
     hazards = ca.SX.sym("hazards", n_hazards, 7)

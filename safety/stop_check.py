@@ -3,7 +3,8 @@ the bound between samples (see `safety.monitor`), in one call.
 
 Outputs (`OUTPUTS`): the lowest slack over rows and samples, per interval the lowest bound between its
 two samples over the rows to conductors and obstacles, the joints' least room to their limits, each
-row's closest sample, and how many rows were evaluated in full.
+row's closest sample (for a skipped row, a lower bound on it: only a row whose threshold can rise, never
+skipped, is read), and how many rows were evaluated in full.
 
 With `broad_phase` (the default) a row is evaluated at the samples only where it can matter. From a
 lower bound on its distance at the setpoint (its capsule's and hazard's bounding spheres, or the exact
@@ -170,7 +171,9 @@ def stop_check_function(
         else:
             a, b = caps
             lb.append(ca.norm_2(mid[a][0] - mid[b][0]) - mid[a][1] - mid[b][1] - arm.radii[a] - arm.radii[b])
-    low = ca.vertcat(*lb) - floor - r @ total if n_act else ca.DM.zeros(0, 1)
+    # Less a nanometre: a bound that is exact (collinear segments, no travel) must not round above the
+    # row's own value, or a skipped row could raise a minimum by an ulp.
+    low = ca.vertcat(*lb) - floor - r @ total - 1e-9 if n_act else ca.DM.zeros(0, 1)
     low_between = ca.repmat(low, 1, n - 1) - 0.5 * spans
     m = BROAD_PHASE_MARGIN_M
     tight = floor < d_min

@@ -79,6 +79,21 @@ def test_non_finite_input_evaluates_every_row_and_is_refused():
     assert r.reason == "non-finite state"
 
 
+def test_non_finite_inputs_give_the_references_flags():
+    _, fast, every = _filters(*SCENES[0])
+    i = int(np.flatnonzero(CASES["scene"] == SCENES[0][0])[0])
+    q, dq, ddq, v_nom, v_prev = (CASES[k][i].copy() for k in ("q", "dq", "ddq", "v_nom", "v_prev"))
+    for which in range(5):  # q, v_prev, v_nom, dq, ddq in turn
+        args = [q.copy(), v_prev.copy(), v_nom.copy(), dq.copy(), ddq.copy()]
+        args[which][which] = np.nan
+        a = dict(zip(OUTPUTS, every.cycle_terms(*args), strict=True))
+        b = dict(zip(OUTPUTS, fast.cycle_terms(*args), strict=True))
+        assert not np.isfinite(a["flags"][2]) and not np.isfinite(b["flags"][2])
+        assert np.array_equal(np.flatnonzero(a["excess"] > 0), np.flatnonzero(b["excess"] > 0))
+        r = fast.filter(args[0], args[2], args[1], args[3], args[4])
+        assert r.status.name == "FALLBACK" and r.reason.startswith("non-finite")
+
+
 @pytest.mark.parametrize(("scene", "target"), SCENES[:2])
 def test_the_layer_sends_the_same_setpoints_with_and_without_the_broad_phase(scene, target):
     held = held_out_scene(str(CASES["scenarios"][scene]), target)
