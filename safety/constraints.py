@@ -126,6 +126,34 @@ def self_pair_indices(names: tuple[str, ...]) -> list[tuple[int, int]]:
 CAPSULE_NAMES = (*(c.name for c in ARM_CAPSULES), "tool")
 
 
+@dataclass(frozen=True)
+class RowKind:
+    """What one row of `rows_sx` measures: a capsule against hazard `hazard`, a capsule above the
+    ground, or self pair `pair` (two capsules)."""
+
+    kind: str
+    """'hazard', 'ground' or 'self'."""
+    capsules: tuple[int, ...]
+    hazard: int = -1
+    pair: int = -1
+
+
+def row_kinds(n_capsules: int, n_hazards: int, rows: np.ndarray) -> list[RowKind]:
+    """The kind of each of `rows` (indices into `rows_sx`'s order), and the capsules it moves with."""
+    pairs = self_pair_indices(CAPSULE_NAMES)
+    out = []
+    for r in (int(x) for x in rows):
+        if r < n_capsules * n_hazards:
+            c, j = divmod(r, n_hazards)
+            out.append(RowKind("hazard", (c,), hazard=j))
+        elif r < n_capsules * n_hazards + n_capsules:
+            out.append(RowKind("ground", (r - n_capsules * n_hazards,)))
+        else:
+            k = r - n_capsules * n_hazards - n_capsules
+            out.append(RowKind("self", tuple(pairs[k]), pair=k))
+    return out
+
+
 def _rows_function(arm: SymbolicArm, n_hazards: int) -> ca.Function:
     hazards = ca.SX.sym("hazards", n_hazards, 7)
     rows, grads = rows_sx(arm, hazards)

@@ -40,6 +40,7 @@ from hotstick.safety.constraints import (
     capsule_ends,
     ground_row,
     hazard_row,
+    row_kinds,
     rows_sx,
     self_pair_indices,
     self_row,
@@ -403,8 +404,9 @@ def cycle_function(
     slack = d - d_min
 
     # The capsules' ends (and their Jacobians) at the setpoint, at its stop's end, and one cycle on.
-    caps = [_CapsuleEnds(a0, a1, j0, j1, arm.q) for a0, a1, j0, j1 in capsule_ends(arm)]
     ends = capsule_ends(arm)
+    caps = [_CapsuleEnds(a0, a1, j0, j1, arm.q) for a0, a1, j0, j1 in ends]
+    kinds = row_kinds(n_caps, n_hazards, active)
     pairs = self_pair_indices(CAPSULE_NAMES)
     flat = ca.vertcat(*[cap.values for cap in caps])
     offsets = np.cumsum([0] + [cap.size for cap in caps])
@@ -423,7 +425,10 @@ def cycle_function(
             out.append(ca.fmax(ca.sqrt(ca.sum1(m0 * m0)), ca.sqrt(ca.sum1(m1 * m1))))
         return ca.vertcat(*out)  # (n_caps, 6)
 
-    rc = ca.DM(_row_capsules(kin, n_hazards, active))
+    rc_np = np.zeros((n_active, n_caps))
+    for p, k in enumerate(kinds):
+        rc_np[p, list(k.capsules)] = 1.0
+    rc = ca.DM(rc_np)  # which capsules each row moves with
     g_q, g_s = rc @ gradient_bound(arm.q), rc @ gradient_bound(arm.q + box.stop_disp)
     r = ca.reshape(reach, N_JOINTS, n_active).T
     lo, hi = box.lo, box.hi
@@ -511,20 +516,19 @@ def cycle_function(
         return tool[1] if c == n_caps - 1 else ca.MX(float(arm.radii[c]))
 
     per_row = []
-    for p, r_i in enumerate(int(x) for x in active):
+    for p, k in enumerate(kinds):
         common = [slack[p], d_min_in[p], d_floor_in[p], shared]
-        if r_i < n_caps * n_hazards:
-            c, j = divmod(r_i, n_hazards)
-            switch, args = row_switch("hazard", (c,)), [*capsule(c), hz_flat[7 * j : 7 * j + 7], radius(c), *common]
-        elif r_i < n_caps * n_hazards + n_caps:
-            c = r_i - n_caps * n_hazards
-            switch, args = row_switch("ground", (c,)), [*capsule(c), radius(c), *common]
+        if k.kind == "hazard":
+            (c,), j = k.capsules, k.hazard
+            args = [*capsule(c), hz_flat[7 * j : 7 * j + 7], radius(c), *common]
+        elif k.kind == "ground":
+            (c,) = k.capsules
+            args = [*capsule(c), radius(c), *common]
         else:
-            k = r_i - n_caps * n_hazards - n_caps
-            a, b = pairs[k]
+            a, b = k.capsules
             ea, eb = capsule(a), capsule(b)
-            args = [ea[0], eb[0], ea[1], eb[1], ea[2], eb[2], *pair_r(k), radius(a), radius(b), *common]
-            switch = row_switch("self", (a, b))
+            args = [ea[0], eb[0], ea[1], eb[1], ea[2], eb[2], *pair_r(k.pair), radius(a), radius(b), *common]
+        switch = row_switch(k.kind, k.capsules)
         per_row.append(switch(near[p], *args))
     out = ca.horzcat(*per_row) if per_row else ca.MX(_ROW_OUT, 0)  # (_ROW_OUT, n_active)
     excess = ca.vertcat(out[0, :].T, out[1, :].T, ex_mid)
@@ -546,19 +550,3 @@ def _far_like(fn: ca.Function, far: ca.Function) -> ca.Function:
     """`far`'s constant output with `fn`'s inputs (a conditional's branches share their signature)."""
     args = [ca.MX.sym(fn.name_in(i), fn.sparsity_in(i)) for i in range(fn.n_in())]
     return ca.Function(f"{fn.name()}_far", args, [far()["o0"]])
-
-
-def _row_capsules(kin: Kinematics, n_hazards: int, active: np.ndarray) -> np.ndarray:
-    """(n_active, n_capsules): which capsules each active row's distance moves with (1 or 2 of them),
-    in `ClearanceRows`' row order."""
-    n_caps = kin.n_capsules
-    pairs = self_pair_indices(CAPSULE_NAMES)
-    out = np.zeros((len(active), n_caps))
-    for p, r in enumerate(int(x) for x in active):
-        if r < n_caps * n_hazards:
-            out[p, r // n_hazards] = 1.0
-        elif r < n_caps * n_hazards + n_caps:
-            out[p, r - n_caps * n_hazards] = 1.0
-        else:
-            out[p, list(pairs[r - n_caps * n_hazards - n_caps])] = 1.0
-    return out

@@ -28,6 +28,7 @@ from hotstick.safety.constraints import (
     ClearanceRows,
     capsule_ends,
     hazard_row,
+    row_kinds,
     self_pair_indices,
     self_row,
 )
@@ -59,22 +60,6 @@ def joint_travel_bound(v0, v1, dt, a, fabs=np.abs, fmin=np.minimum, fmax=np.maxi
     t_peak = fmin(fmax((u1 - u0 + a * dt) / (2 * a), 0.0), dt)
     peak = u0 + a * t_peak
     return 0.5 * (t_peak * (u0 + peak) + (dt - t_peak) * (peak + u1))
-
-
-def _row_kinds(n_caps: int, n_hazards: int, active: np.ndarray):
-    """Per active row: (kind, capsules, hazard index or -1, self pair index or -1)."""
-    pairs = self_pair_indices(CAPSULE_NAMES)
-    out = []
-    for r in (int(x) for x in active):
-        if r < n_caps * n_hazards:
-            c, j = divmod(r, n_hazards)
-            out.append(("hazard", (c,), j, -1))
-        elif r < n_caps * n_hazards + n_caps:
-            out.append(("ground", (r - n_caps * n_hazards,), -1, -1))
-        else:
-            k = r - n_caps * n_hazards - n_caps
-            out.append(("self", pairs[k], -1, k))
-    return out
 
 
 def _row_function(kind: str, n_caps_row: int, n: int, swept: bool, name: str) -> ca.Function:
@@ -122,7 +107,7 @@ def stop_check_function(
     reach: n_active x 6 row-major, the rows' capsules' reach) -> `OUTPUTS`."""
     arm = kin.symbolic
     n_caps, n_act = len(arm.radii), len(active)
-    kinds = _row_kinds(n_caps, n_hazards, active)
+    kinds = row_kinds(n_caps, n_hazards, active)
     swept = [bool(rows.is_hazard_row[r]) for r in active]
     qs, vs = ca.SX.sym("qs", N_JOINTS, n), ca.SX.sym("vs", N_JOINTS, n)
     a0, dt = ca.SX.sym("a0", N_JOINTS), ca.SX.sym("dt")
@@ -160,7 +145,8 @@ def stop_check_function(
     total = ca.sum2(travel)
     mid = [(e[0:3, 0] + 0.5 * e[6:9, 0], 0.5 * ca.norm_2(e[6:9, 0])) for e in cap_ends]
     lb = []
-    for kind, caps, j, _ in kinds:
+    for k in kinds:
+        kind, caps, j = k.kind, k.capsules, k.hazard
         c = caps[0]
         if kind == "hazard":
             h = hazards[j, :].T
@@ -218,10 +204,11 @@ def stop_check_function(
         return functions[key]
 
     args, firsts = [], []
-    for p, (kind, caps, j, k) in enumerate(kinds):
+    for p, row in enumerate(kinds):
+        kind, caps, j = row.kind, row.capsules, row.hazard
         a = [cap_mx[c] for c in caps]
         if kind == "self":
-            a.append(pair_mx[k])
+            a.append(pair_mx[row.pair])
         if kind == "hazard":
             a.append(haz_mx[7 * j : 7 * j + 7])
         a += [radius(c) for c in caps] + [floor_mx[p], spans_mx[p, :]]
@@ -236,7 +223,8 @@ def stop_check_function(
         low_near = ca.mmin(first_all[0, :])
         between_near = [ca.mmin(first_all[1 + k, :]) for k in range(n - 1)]
         finals, again = [], []
-        for p, (kind, caps, _, _) in enumerate(kinds):
+        for p, row in enumerate(kinds):
+            kind, caps = row.kind, row.capsules
             fv = far_values_mx[p, :].T
             # A skipped row's bounds must not come below what the evaluated rows give.
             short = fv[0] < low_near
