@@ -110,6 +110,9 @@ class CanMaster:
         self._fresh = set()
         self.heartbeat_ms, self.consumer_timeout_ms = heartbeat_ms, consumer_timeout_ms
         self._hb_task = None
+        self._hb_on = False
+        self._hb_cycle_s: float | None = None
+        self._hb_elapsed_s = 0.0
         self.sent_frames: list[tuple[int, int, bool]] = []
         """(cob id, data length, FD frame) of every cyclic frame on the bus, for its load."""
         self.emcy: list[tuple[int, int]] = []
@@ -203,14 +206,33 @@ class CanMaster:
             node.nmt.state = "OPERATIONAL"
         time.sleep(0.02)
 
-    def resume_heartbeat(self) -> None:
-        """Produce the controller's heartbeat (NMT state operational) every heartbeat_ms (one task,
-        however often it is called: a re-armed run starts the master again)."""
+    def heartbeat_on_cycles(self, cycle_s: float) -> None:
+        """Lockstep: produce the heartbeat on the controller's cycle clock, with the SYNC of each cycle
+        that completes a heartbeat period (every `cycle_s` of `sync` counts), not from a wall-clock
+        thread. In lockstep the drives count time in cycles too: a heartbeat thread starved on a
+        loaded machine would otherwise miss beats the controller never missed."""
+        beating = self._hb_on
         self.pause_heartbeat()
-        self._hb_task = self.network.send_periodic(0x700 + CONTROLLER_NODE_ID, bytes([0x05]), self.heartbeat_ms / 1000)
+        self._hb_cycle_s = cycle_s
+        if beating:
+            self.resume_heartbeat()
+
+    def resume_heartbeat(self) -> None:
+        """Produce the controller's heartbeat (NMT state operational) every heartbeat_ms, one now
+        (one task, however often it is called: a re-armed run starts the master again)."""
+        self.pause_heartbeat()
+        self._hb_on = True
+        if self._hb_cycle_s is None:
+            self._hb_task = self.network.send_periodic(
+                0x700 + CONTROLLER_NODE_ID, bytes([0x05]), self.heartbeat_ms / 1000
+            )
+        else:
+            self._hb_elapsed_s = 0.0
+            self._send(0x700 + CONTROLLER_NODE_ID, bytes([0x05]))
 
     def pause_heartbeat(self) -> None:
         """Stop the heartbeat (a stalled controller, for fault injection)."""
+        self._hb_on = False
         if self._hb_task is not None:
             with contextlib.suppress(can.CanError, OSError):  # the bus is already gone: nothing is sent
                 self._hb_task.stop()
@@ -255,9 +277,16 @@ class CanMaster:
             self.sent_frames.append((cob, 8, self.bus.fd))
 
     def sync(self) -> None:
+        """End the cycle: the heartbeat when due on the cycle clock (`heartbeat_on_cycles`), then SYNC."""
         with self._lock:
             self._fresh.clear()
             self._cycle_event.clear()
+        if self._hb_on and self._hb_cycle_s is not None:
+            self._hb_elapsed_s += self._hb_cycle_s
+            period_s = self.heartbeat_ms / 1000
+            if self._hb_elapsed_s >= period_s - 1e-9:  # a period on average, at most one cycle more
+                self._hb_elapsed_s -= period_s
+                self._send(0x700 + CONTROLLER_NODE_ID, bytes([0x05]))
         if self._send(SYNC_COB, b""):
             self.sent_frames.append((SYNC_COB, 0, False))
 

@@ -158,6 +158,8 @@ class Controller:
         self._sync_sent_s = 0.0
         self.scenario, self.episode, self.policy, self.master = scenario, episode, policy, master
         self.cycle_s = cycle_s
+        if mode == "lockstep":
+            master.heartbeat_on_cycles(cycle_s)  # the drives count lockstep time in cycles too
         self.kin = Kinematics(RobotDescription(tool=scenario.tool))
         self.scene = SceneGeometry.from_scenario(scenario)
         self.tc = self.scene.conductor_index(episode.target_conductor)

@@ -155,8 +155,11 @@ class Injector:
             elif f.kind == "drive_fault":
                 self.arm.drives[f.node - 1].fault(0x8611)
             elif f.kind == "stall":
-                ctl.master.pause_heartbeat()
-                time.sleep(f.seconds)  # nothing on the bus from the controller
+                ctl.master.pause_heartbeat()  # nothing on the bus from the controller
+                if ctl.mode == "lockstep":
+                    self.arm.advance(f.seconds)  # no SYNC: the drives' own clock runs meanwhile
+                else:
+                    time.sleep(f.seconds)
                 ctl.master.resume_heartbeat()
             elif f.kind in TAMPER:
                 self.arm.tamper_feedback(f.node, TAMPER[f.kind])

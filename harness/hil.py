@@ -26,7 +26,6 @@ from pathlib import Path
 
 import numpy as np
 
-from hotstick.core import cia402
 from hotstick.core.can_frames import BusConfig
 from hotstick.core.cpu_times import cpu_times, steal_fraction
 from hotstick.core.io import atomic_write_text
@@ -113,15 +112,8 @@ def run_episode(
                     ctl.run(duration_s, fault_hook=injector)
                 run_wall_s, cpu1 = time.perf_counter() - t_run, cpu_times()
                 if master.bus_off and mode == "lockstep":
-                    # The controller can send nothing more, so no SYNC advances the physics: wait out
-                    # the drives' heartbeat consumer (wall clock), then let their clock run while
-                    # they stop.
-                    time.sleep(arm.consumer_timeout_s)
-                    deadline = time.monotonic() + 2.0  # a loaded machine may run the watchdog late
-                    while time.monotonic() < deadline and any(
-                        d.state == cia402.State.OPERATION_ENABLED for d in arm.drives
-                    ):
-                        time.sleep(0.005)
+                    # The controller can send nothing more, so no SYNC advances the physics: the
+                    # drives' own clock runs while their heartbeat consumer times out and they stop.
                     arm.advance(1.0)
                 if mode == "lockstep":
                     arm.settle(1.0)

@@ -14,7 +14,8 @@ runs the cycle when no SYNC comes within `SYNC_GRACE` periods (a late or silent 
 
 Faults: following error beyond 0x6065 and a joint at its position limit put the drive in FAULT with
 an EMCY; missing controller heartbeats for longer than 0x1016 make every drive quick-stop (abort
-connection) with an EMCY; quick stop ramps to rest at 0x6085 and ends in SWITCH ON DISABLED.
+connection) with an EMCY, the time counted on the drives' clock (the physics' in lockstep); quick
+stop ramps to rest at 0x6085 and ends in SWITCH ON DISABLED.
 """
 
 from __future__ import annotations
@@ -283,10 +284,15 @@ class SimulatedArm:
                 lambda index, subindex, od, data, d=d: self._od_write(d, index, subindex, od, data)
             )
         self._closed = False
-        # The heartbeat consumer runs on its own clock, as in a drive: a silent controller is caught
-        # even when no SYNC arrives (lockstep) to step the drives.
-        self._watchdog = threading.Thread(target=self._watch, name="drive-heartbeat-consumer", daemon=True)
-        self._watchdog.start()
+        # The heartbeat consumer counts the drives' time. In realtime that is the wall clock, on a
+        # thread of its own as in a drive, so a silent controller is caught whatever else runs. In
+        # lockstep the drives' time is the physics', which moves only with their cycles (a SYNC, or
+        # `advance` for a controller that fell silent): checked at each cycle, a loaded machine's
+        # scheduling can neither trip it nor hide a missed beat.
+        self._watchdog: threading.Thread | None = None
+        if mode == "realtime":
+            self._watchdog = threading.Thread(target=self._watch, name="drive-heartbeat-consumer", daemon=True)
+            self._watchdog.start()
         self._clock: threading.Thread | None = None
         if mode == "realtime":
             # The physics runs on the wall clock. Synchronous PDOs (transmission type 1 in the EDS):
@@ -318,13 +324,22 @@ class SimulatedArm:
             time.sleep(min(due - now, self.cycle_s / 4))
 
     def _watch(self) -> None:
+        """Realtime: the heartbeat consumer on the wall clock."""
         while not self._closed:
             time.sleep(0.005)
-            hb = self._last_controller_heartbeat
-            if hb is not None and time.monotonic() - hb > self.consumer_timeout_s:
+            if self._heartbeat_lost(time.monotonic()):
                 with self._lock:
-                    for d in self.drives:
-                        d.quick_stop(EMCY_HEARTBEAT)
+                    self._abort_connection()
+
+    def _heartbeat_lost(self, now_s: float) -> bool:
+        """The controller's last heartbeat is older than the consumer time on the drives' clock
+        (`now_s`, on the heartbeat's clock)."""
+        hb = self._last_controller_heartbeat
+        return hb is not None and now_s - hb > self.consumer_timeout_s + 1e-9
+
+    def _abort_connection(self) -> None:
+        for d in self.drives:
+            d.quick_stop(EMCY_HEARTBEAT)
 
     # -- the object dictionary over SDO (python-can's notifier thread) ---------------------------
     def _od_read(self, d: Drive, index: int, subindex: int) -> int | None:
@@ -373,7 +388,9 @@ class SimulatedArm:
             d.on_command(bytes(data))
 
     def _on_controller_heartbeat(self, cob_id: int, data: bytearray, timestamp: float) -> None:
-        self._last_controller_heartbeat = time.monotonic()
+        with self._lock:
+            lockstep = self.mode == "lockstep"
+            self._last_controller_heartbeat = float(self.physics.data.time) if lockstep else time.monotonic()
 
     def _on_sync(self, cob_id: int, data: bytearray, timestamp: float) -> None:
         with self._lock:
@@ -393,6 +410,8 @@ class SimulatedArm:
     def step(self) -> None:
         """Apply the drives' commands, advance the physics one cycle, send every drive's feedback."""
         data = self.physics.data
+        if self.mode == "lockstep" and self._heartbeat_lost(float(data.time)):
+            self._abort_connection()
         for sub in range(self.substeps):
             # The drives' position loops run at the physics rate, the setpoint interpolated across the cycle.
             q, dq = data.qpos[:N_JOINTS], data.qvel[:N_JOINTS]
@@ -526,7 +545,8 @@ class SimulatedArm:
         if self._closed:
             return
         self._closed = True
-        self._watchdog.join(timeout=1.0)
+        if self._watchdog is not None:
+            self._watchdog.join(timeout=1.0)
         if self._clock is not None:
             self._clock.join(timeout=1.0)
         for d in self.drives:

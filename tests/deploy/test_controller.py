@@ -1,6 +1,7 @@
 """The controller's loop on its own, in lockstep against the simulated arm: six CiA 402 drives as
 canopen nodes on python-can's virtual bus, MuJoCo behind them, a real ONNX policy in front."""
 
+import time
 import uuid
 
 import numpy as np
@@ -117,6 +118,28 @@ def test_a_stopped_controller_moves_only_after_a_rearm_whose_first_command_is_th
     # The layer restarted from the measured position: the first setpoint is within a cycle of it.
     assert np.max(np.abs(ctl.telemetry.q_cmd_rad[n_before] - resting)) < 1e-3
     assert ctl.telemetry.state[n_before] == "running"
+
+
+def test_a_slow_lockstep_cycle_is_not_a_silent_controller(rig):
+    # Lockstep: a cycle that takes twice the drives' heartbeat consumer time on the wall clock (a
+    # loaded machine) must not trip the drives; they count cycles, and the heartbeat goes with them.
+    ctl, arm = rig
+    ctl.run(0.3, fault_hook=_at(10, lambda c, fb: time.sleep(2 * arm.consumer_timeout_s)))
+    assert ctl.stops == [] and set(ctl.telemetry.state) == {"running"}
+    assert all(0x8130 not in d.counters.emcy for d in arm.drives)
+
+
+def test_a_silent_lockstep_controller_is_caught_on_the_drives_clock(rig):
+    # The heartbeat stops while SYNCs go on: the drives quick-stop after their consumer time of
+    # cycles (0.15 s, 15 cycles at 100 Hz) and the controller sees them leave operation enabled.
+    ctl, arm = rig
+    ctl.run(1.0, fault_hook=_at(10, lambda c, fb: c.master.pause_heartbeat()))
+    assert all(0x8130 in d.counters.emcy for d in arm.drives)
+    stop = ctl.stops[0]
+    assert stop.cause.startswith(("EMCY 0x8130", "a drive left operation enabled")), stop.cause
+    # The last beat went out at or before cycle 10; the stop comes one consumer time of cycles later.
+    consumer_cycles = round(arm.consumer_timeout_s / CYCLE_S)
+    assert 10 + consumer_cycles - 5 <= stop.cycle <= 10 + consumer_cycles + 2, stop.cycle
 
 
 def test_lost_feedback_stops_the_arm_and_it_keeps_braking_from_its_setpoints(rig):

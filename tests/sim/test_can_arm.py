@@ -149,13 +149,18 @@ def test_controller_silence_quick_stops_every_drive_with_an_emcy(rig):
     master.net.subscribe(0x81, lambda cob, data, ts: emcy.append(int.from_bytes(data[:2], "little")))
     fb = _enable(master, q0)
     master.net.send_message(0x700 + 0x7F, bytes([0x05]))  # one controller heartbeat, then silence
-    time.sleep(arm.consumer_timeout_s + 0.05)
-    states = set()
-    for _ in range(50):
-        fb = master.cycle({})  # SYNC only: the controller has gone quiet
-        states |= {cia402.state_of(fb[i][0]) for i in NODE_IDS}
+    time.sleep(0.05)
+    # SYNC only: the controller's heartbeat has gone quiet. In lockstep the consumer counts the
+    # drives' cycles, so the wall time the loop takes does not matter.
+    states, enabled_cycles = [], 0
+    for _ in range(200):
+        fb = master.cycle({})
+        states.append({cia402.state_of(fb[i][0]) for i in NODE_IDS})
+        enabled_cycles += cia402.State.OPERATION_ENABLED in states[-1]
     assert all(cia402.state_of(fb[i][0]) == cia402.State.SWITCH_ON_DISABLED for i in NODE_IDS)
-    assert cia402.State.OPERATION_ENABLED not in states
+    # Operation stays enabled for the consumer time after the heartbeat (0.15 s: 75 cycles of 2 ms), no longer.
+    consumer_cycles = round(arm.consumer_timeout_s / arm.cycle_s)
+    assert consumer_cycles - 1 <= enabled_cycles <= consumer_cycles + 1
     time.sleep(0.05)
     assert 0x8130 in emcy
     assert all(0x8130 in d.counters.emcy for d in arm.drives)
