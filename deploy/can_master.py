@@ -50,6 +50,8 @@ from hotstick.core.robot import N_JOINTS
 
 EXPECTED_DEVICE_TYPE = 0x00020192
 EXPECTED_PRODUCT = 0x402
+_HEARTBEAT = (0x700 + CONTROLLER_NODE_ID, bytes([0x05]))
+"""The controller's heartbeat frame: its COB id and its NMT state (operational)."""
 
 
 class StartupError(RuntimeError):
@@ -223,12 +225,10 @@ class CanMaster:
         self.pause_heartbeat()
         self._hb_on = True
         if self._hb_cycle_s is None:
-            self._hb_task = self.network.send_periodic(
-                0x700 + CONTROLLER_NODE_ID, bytes([0x05]), self.heartbeat_ms / 1000
-            )
+            self._hb_task = self.network.send_periodic(*_HEARTBEAT, self.heartbeat_ms / 1000)
         else:
             self._hb_elapsed_s = 0.0
-            self._send(0x700 + CONTROLLER_NODE_ID, bytes([0x05]))
+            self._send(*_HEARTBEAT)
 
     def pause_heartbeat(self) -> None:
         """Stop the heartbeat (a stalled controller, for fault injection)."""
@@ -283,10 +283,9 @@ class CanMaster:
             self._cycle_event.clear()
         if self._hb_on and self._hb_cycle_s is not None:
             self._hb_elapsed_s += self._hb_cycle_s
-            period_s = self.heartbeat_ms / 1000
-            if self._hb_elapsed_s >= period_s - 1e-9:  # a period on average, at most one cycle more
-                self._hb_elapsed_s -= period_s
-                self._send(0x700 + CONTROLLER_NODE_ID, bytes([0x05]))
+            if self._hb_elapsed_s >= self.heartbeat_ms / 1000 - 1e-9:  # a period on average, at most a cycle more
+                self._hb_elapsed_s -= self.heartbeat_ms / 1000
+                self._send(*_HEARTBEAT)
         if self._send(SYNC_COB, b""):
             self.sent_frames.append((SYNC_COB, 0, False))
 
