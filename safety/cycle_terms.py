@@ -117,6 +117,13 @@ def stop_displacement(v, acc, a, j):
     return sgn * ca.if_else(over, p_up, p_down)
 
 
+def stop_travel_function() -> ca.Function:
+    """`stop_displacement` of the six joints at their limits, compiled once: (dq, ddq) -> travel."""
+    v, acc = ca.SX.sym("dq", N_JOINTS), ca.SX.sym("ddq", N_JOINTS)
+    travel = stop_displacement(v, acc, ca.DM(DDQ_MAX_RAD_S2), ca.DM(DDDQ_MAX_RAD_S3))
+    return ca.Function("stop_travel", [v, acc], [travel])
+
+
 class _Box:
     """The joint velocity box of one cycle and what the barrier rows need of it (expressions)."""
 

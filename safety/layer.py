@@ -24,9 +24,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from hotstick.core.kinematics import Kinematics
-from hotstick.core.robot import N_JOINTS
+from hotstick.core.robot import N_JOINTS, Q_MAX_RAD, Q_MIN_RAD
 from hotstick.core.scene import SceneGeometry
 from hotstick.core.smoothing import JerkLimitedSmoother, Setpoint, SmoothStatus
+from hotstick.safety.cycle_terms import stop_travel_function
 from hotstick.safety.filter import FilterResult, FilterStatus, SafetyConfig, SafetyFilter
 from hotstick.safety.monitor import Monitor, MonitorResult
 
@@ -88,6 +89,7 @@ class SafetyLayer:
         """Cycles in which the monitor refused the setpoint and the last verified stop was followed."""
         self._refused_in_row = 0
         self._followed_tight = False
+        self._stop_travel = stop_travel_function()
 
     @property
     def last_command_rad_s(self) -> np.ndarray:
@@ -105,6 +107,21 @@ class SafetyLayer:
         self._v_cmd = np.array(self.smoother.state.dq_rad_s)
         self.braking, self.cause = False, ""
         self._refused_in_row = 0
+
+    def _within_limit_buffer(self, q_pulled: np.ndarray, previous: Setpoint) -> np.ndarray:
+        """A yield's positions, each joint held where its pull would carry the setpoint's jerk-limited
+        stop further into the filter's buffer at the joint limits than the stop already reached.
+
+        The pull is toward the measured arm, which on a braking joint runs ahead of its setpoint: the
+        yield then moved the stop's end forward (4.6 mm-rad a yield), past the filter's speed bound and
+        look-ahead, which guard the stop of the setpoint as it was. Nine such yields took a `limits`
+        adversary's wrist 1 from 0.02 rad short of the buffer to rest 7e-5 rad short of the limit, and
+        the drive's tracking carried it past."""
+        buf = self.cfg.position_buffer_rad
+        travel = np.asarray(self._stop_travel(previous.dq_rad_s, previous.ddq_rad_s2), float).ravel()
+        hi = np.maximum(previous.q_rad, Q_MAX_RAD - buf - travel)
+        lo = np.minimum(previous.q_rad, Q_MIN_RAD + buf - travel)
+        return np.clip(q_pulled, lo, hi)
 
     def brake(self, cause: str) -> None:
         """Stop from the current setpoint on (latched until `rearm`)."""
@@ -140,7 +157,8 @@ class SafetyLayer:
                 advance = self.monitor.tracking_error(ahead, previous.q_rad)
                 keep = max(0.0, self.cfg.tracking_yield_fraction * budget - advance) / lag
                 q = np.asarray(q_measured, float)
-                previous = Setpoint(q + keep * (previous.q_rad - q), previous.dq_rad_s, previous.ddq_rad_s2)
+                pulled = self._within_limit_buffer(q + keep * (previous.q_rad - q), previous)
+                previous = Setpoint(pulled, previous.dq_rad_s, previous.ddq_rad_s2)
                 self.smoother.state = previous
                 self.yields += 1
         if not self.braking:

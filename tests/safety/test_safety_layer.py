@@ -215,6 +215,37 @@ def test_a_joint_accelerating_toward_its_limit_brakes_in_time():
     assert top > Q_MAX_RAD[5] - 0.1
 
 
+def test_a_yield_does_not_carry_a_braking_joint_into_its_limit_buffer():
+    # A lagging arm makes the setpoint yield toward it, and a braking joint runs ahead of its
+    # setpoint: pulled toward the arm, that joint's stop would end further on each yield, past what
+    # the filter's speed bound and look-ahead guard (a `limits` adversary so came to rest 7e-5 rad
+    # short of wrist 1's limit, and the drive's tracking carried the joint past it).
+    lay = SafetyLayer(
+        KIN, SCENE, position_uncertainty_m=SC.position_uncertainty_m, target_conductor=TC, config=TEST_CFG
+    )
+    q0 = HOME_Q_RAD.copy()
+    q0[5] = Q_MAX_RAD[5] - 1.0
+    lay.rearm(q0)
+    budget = TEST_CFG.tracking_error_m
+    lag_m = 0.5 * (TEST_CFG.tracking_yield_fraction + TEST_CFG.tracking_brake_fraction) * budget
+    behind = np.zeros(6)
+    behind[0] = 0.01
+    behind[0] *= lag_m / lay.monitor.tracking_error(q0 + behind, q0)
+    edge = Q_MAX_RAD[5] - TEST_CFG.position_buffer_rad
+    top, sp = -np.inf, lay.smoother.state
+    for k in range(800):
+        measured = sp.q_rad.copy()
+        measured[0] -= behind[0] * (-1) ** k  # the base off its setpoint by lag_m, to either side
+        measured[5] += 0.02 * (sp.dq_rad_s[5] > 0) * (sp.ddq_rad_s2[5] < 0)  # the braking wrist ahead
+        r = lay.step(np.array([0, 0, 0, 0, 0, DQ_MAX_RAD_S[5]]), measured, sp.dq_rad_s)
+        assert not lay.braking, lay.cause
+        sp = r.setpoint
+        top = max(top, sp.q_rad[5])
+    assert lay.yields > 100
+    assert abs(sp.dq_rad_s[5]) < 1e-3
+    assert top <= edge + 0.005, f"the setpoint came {top - edge:.4f} rad into the buffer"
+
+
 def test_the_filters_stop_displacement_matches_ruckigs_stop():
     # The stop barrier and the look-ahead place the stop's end with `stop_displacement`; the monitor
     # checks Ruckig's true jerk-limited stop. Short of it, setpoints the filter passes are refused;
