@@ -31,6 +31,9 @@ from hotstick.safety.cycle_terms import stop_travel_function
 from hotstick.safety.filter import FilterResult, FilterStatus, SafetyConfig, SafetyFilter
 from hotstick.safety.monitor import Monitor, MonitorResult
 
+PREDICTED_YIELD_MARGIN_M = 0.002
+"""A yield made for the next cycle's advance leaves the lag this far short of the brake's."""
+
 
 @dataclass(frozen=True)
 class CycleResult:
@@ -123,6 +126,18 @@ class SafetyLayer:
         lo = np.minimum(previous.q_rad, Q_MIN_RAD + buf - travel)
         return np.clip(q_pulled, lo, hi)
 
+    def _lag_next(self, q_measured: np.ndarray, dq_measured: np.ndarray | None, sp: Setpoint) -> float:
+        """The lag one cycle on if the arm and the setpoint both keep their velocities (0 without the
+        measured velocities): it grows by the setpoint's advance where the arm was just caught."""
+        if dq_measured is None or not np.all(np.isfinite(dq_measured)):
+            return 0.0
+        dt = self.cfg.cycle_s
+        return self.monitor.tracking_error(q_measured + dq_measured * dt, sp.q_rad + sp.dq_rad_s * dt)
+
+    def _advance(self, sp: Setpoint) -> float:
+        """How far the arm's points move in one cycle at the setpoint's velocity (m)."""
+        return self.monitor.tracking_error(sp.q_rad + sp.dq_rad_s * self.cfg.cycle_s, sp.q_rad)
+
     def brake(self, cause: str) -> None:
         """Stop from the current setpoint on (latched until `rearm`)."""
         if not self.braking:
@@ -143,19 +158,30 @@ class SafetyLayer:
         if q_measured is not None and not self.braking:
             lag = self.monitor.tracking_error(q_measured, previous.q_rad)
             budget = self.cfg.tracking_error_m
-            if not lag <= self.cfg.tracking_brake_fraction * budget:
+            brake_m = self.cfg.tracking_brake_fraction * budget
+            if not lag <= brake_m:
                 # Brake along the stop the monitor verified from the last setpoint: a stop restarted
                 # from the measured state has not been checked (in verify-safety it ran the wrist
                 # into the ground).
                 self.brake(f"tracking error {1000 * lag:.0f} mm (budget {1000 * budget:.0f} mm)")
-            elif lag > self.cfg.tracking_yield_fraction * budget:
+            elif (
+                lag > self.cfg.tracking_yield_fraction * budget
+                or self._lag_next(q_measured, dq_measured, previous) > brake_m - PREDICTED_YIELD_MARGIN_M
+            ):
                 # Yield: the next setpoint starts from a position pulled back toward the arm. It is
                 # filtered, smoothed and checked by the monitor like any other. It is pulled back by
-                # the cycle's own advance too (at 100 Hz a pressing tool's setpoint moves 3-6 mm a
-                # cycle, the whole band between yield and brake), so a held arm stays at the yield lag.
-                ahead = previous.q_rad + previous.dq_rad_s * self.cfg.cycle_s
-                advance = self.monitor.tracking_error(ahead, previous.q_rad)
-                keep = max(0.0, self.cfg.tracking_yield_fraction * budget - advance) / lag
+                # the cycle's own advance too (at 100 Hz a pressing tool's setpoint moves 3-13 mm a
+                # cycle, more than the band between yield and brake), so a held arm stays at the
+                # yield lag. For the same reason it yields below the yield lag where the lag a cycle
+                # on, the arm and the setpoint keeping their velocities, would come within the margin
+                # of the brake's: at 100 Hz a tool caught on its line went from 1 mm of lag to 9 and
+                # then 20 in two cycles, never yielding. Then it is pulled back only as far as keeps
+                # a held arm's next lag within that margin.
+                advance = self._advance(previous)
+                yield_m = self.cfg.tracking_yield_fraction * budget
+                if lag <= yield_m:  # only as far as keeps the next cycle's lag short of the brake's
+                    yield_m = brake_m - PREDICTED_YIELD_MARGIN_M
+                keep = max(0.0, yield_m - advance) / lag
                 q = np.asarray(q_measured, float)
                 pulled = self._within_limit_buffer(q + keep * (previous.q_rad - q), previous)
                 previous = Setpoint(pulled, previous.dq_rad_s, previous.ddq_rad_s2)

@@ -195,6 +195,29 @@ def test_a_held_arm_makes_the_setpoint_yield_instead_of_braking(cycle_s, push_ra
     assert lay.braking and "tracking error" in lay.cause
 
 
+def test_an_arm_caught_in_motion_makes_the_setpoint_yield_before_the_brake():
+    # At 100 Hz a cycle's advance (~10 mm here) is more than the band between the yield and the
+    # brake: an arm caught mid-motion (the tool on its line) reads less than the yield lag after
+    # the first cycle and more than the brake's after the second, unless the layer yields where one
+    # more cycle's advance would pass the brake's lag.
+    cfg = SafetyConfig(time_limit_s=1.0, cycle_s=0.01)
+    lay = SafetyLayer(KIN, SCENE, position_uncertainty_m=SC.position_uncertainty_m, target_conductor=TC, config=cfg)
+    lay.rearm(HOME_Q_RAD)
+    push = np.array([1.3, 0, 0, 0, 0, 0])
+    sp = lay.smoother.state
+    for _ in range(40):  # the arm following its setpoints exactly, up to speed
+        sp = lay.step(push, sp.q_rad, sp.dq_rad_s).setpoint
+    advance = lay.monitor.tracking_error(sp.q_rad + sp.dq_rad_s * cfg.cycle_s, sp.q_rad)
+    yield_m, brake_m = (f * cfg.tracking_error_m for f in (cfg.tracking_yield_fraction, cfg.tracking_brake_fraction))
+    assert brake_m - yield_m < advance < yield_m
+    held, worst = sp.q_rad.copy(), 0.0
+    for _ in range(30):
+        r = lay.step(push, held, np.zeros(6))
+        assert not lay.braking, lay.cause
+        worst = max(worst, lay.monitor.tracking_error(held, r.setpoint.q_rad))
+    assert worst < brake_m
+
+
 def test_a_joint_accelerating_toward_its_limit_brakes_in_time():
     # Full speed asked toward the wrist's upper limit from rest: the smoother lags the command, and
     # the filter must start braking the setpoint while its jerk-limited stop still ends short of the
