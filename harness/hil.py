@@ -10,8 +10,8 @@ report.json: episodes, success_rate, clearance_violations, collisions, limit_vio
 the physics, every physics step), min_clearance_m, faults_injected, faults_handled, stops (cause and
 reaction time), cycle_time_us (p50, p99, max), deadline_misses, cycles, bus_load (the fraction of time
 the bus was busy, from the frames actually sent, worst-case bit stuffing; FD frames with their data
-phase at the data rate), can (the rates), invariants_ok. Exit status 1 if an invariant
-broke.
+phase at the data rate), can (the rates), code_version (the commit run), invariants_ok. Exit status
+1 if an invariant broke.
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ from hotstick.harness.arm_process import arm_elsewhere, arm_stats
 from hotstick.harness.bus_analyser import bus_log_elsewhere
 from hotstick.harness.hil_report import markdown, write_plots
 from hotstick.harness.staged import episode_limit_s
+from hotstick.learn.run_files import code_version
 from hotstick.sim.can_arm import DRIVE_HEARTBEAT_MS, SimulatedArm
 
 
@@ -267,6 +268,7 @@ def hil(
         "rejected_frames": sum(r["rejected_frames"] for r in runs),
         "per_episode": [{k: v for k, v in r.items() if k not in ("compute_us", "period_us")} for r in runs],
     }
+    report["code_version"] = code_version()
     report["invariants_ok"] = report["clearance_violations"] == report["collisions"] == report["limit_violations"] == 0
     atomic_write_text(out / "report.json", json.dumps(report, indent=1, default=float))
     write_plots(out, scenario, episodes[0], bus, cycle_s, load)

@@ -181,12 +181,13 @@ class SafetyLayer:
                 yield_m = self.cfg.tracking_yield_fraction * budget
                 if lag <= yield_m:  # only as far as keeps the next cycle's lag short of the brake's
                     yield_m = brake_m - PREDICTED_YIELD_MARGIN_M
-                keep = max(0.0, yield_m - advance) / lag
-                q = np.asarray(q_measured, float)
-                pulled = self._within_limit_buffer(q + keep * (previous.q_rad - q), previous)
-                previous = Setpoint(pulled, previous.dq_rad_s, previous.ddq_rad_s2)
-                self.smoother.state = previous
-                self.yields += 1
+                keep = max(0.0, yield_m - advance) / lag if lag > 0.0 else 1.0
+                if keep < 1.0:  # else the lag and the setpoint's advance stay within it: nothing to pull
+                    q = np.asarray(q_measured, float)
+                    pulled = self._within_limit_buffer(q + keep * (previous.q_rad - q), previous)
+                    previous = Setpoint(pulled, previous.dq_rad_s, previous.ddq_rad_s2)
+                    self.smoother.state = previous
+                    self.yields += 1
         if not self.braking:
             fr = self.filter.filter(previous.q_rad, v_nominal, self._v_cmd, previous.dq_rad_s, previous.ddq_rad_s2)
             if fr.status == FilterStatus.FALLBACK:

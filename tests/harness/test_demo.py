@@ -3,6 +3,7 @@ whole harness (ONNX policy, safety layer, Ruckig, CANopen over python-can's virt
 
 from hotstick.deploy.shipped import shipped_policy
 from hotstick.harness.hil import hil
+from hotstick.learn.run_files import code_version
 from hotstick.sim.episodes import default_scenario
 from hotstick.tools.cli import Demo
 
@@ -18,3 +19,4 @@ def test_every_episode_of_the_demo_reaches_the_target_without_a_stop(tmp_path):
     # through it on the way, the line held the tool, and the tracking error braked the arm at cycle 45.
     assert r["stops"] == []
     assert [e["success"] for e in r["per_episode"]] == [True] * len(episodes)
+    assert r["code_version"] == code_version()  # a report names the commit it ran

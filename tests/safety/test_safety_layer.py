@@ -216,6 +216,12 @@ def test_an_arm_caught_in_motion_makes_the_setpoint_yield_before_the_brake():
         assert not lay.braking, lay.cause
         worst = max(worst, lay.monitor.tracking_error(held, r.setpoint.q_rad))
     assert worst < brake_m
+    # An arm read on its setpoint but moving fast the other way (the lag would grow as much as if it
+    # were caught) has nothing to pull back: no yield, and no division by its zero lag.
+    sp = lay.smoother.state
+    yields = lay.yields
+    lay.step(np.zeros(6), sp.q_rad, -50 * sp.dq_rad_s - 2.0)
+    assert lay.yields == yields
 
 
 def test_a_joint_accelerating_toward_its_limit_brakes_in_time():
