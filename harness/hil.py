@@ -213,6 +213,7 @@ def hil(
     by default."""
     bus = bus or BusConfig()
     out.mkdir(parents=True, exist_ok=True)
+    version = code_version()  # the code as the run starts
     runs = []
     for i, k in enumerate(episodes):
         limit = episode_limit_s(scenario.episodes[k]) if duration_s is None else duration_s
@@ -268,7 +269,7 @@ def hil(
         "rejected_frames": sum(r["rejected_frames"] for r in runs),
         "per_episode": [{k: v for k, v in r.items() if k not in ("compute_us", "period_us")} for r in runs],
     }
-    report["code_version"] = code_version()
+    report["code_version"] = version
     report["invariants_ok"] = report["clearance_violations"] == report["collisions"] == report["limit_violations"] == 0
     atomic_write_text(out / "report.json", json.dumps(report, indent=1, default=float))
     write_plots(out, scenario, episodes[0], bus, cycle_s, load)

@@ -35,7 +35,9 @@ class SafetyConfig:
     tracking_yield_fraction: float = 0.4
     """Below the brake, a lag past this fraction of the budget makes the setpoint yield: its position is
     pulled back toward the measured arm (velocity and acceleration kept, so the jerk limits hold) until
-    the lag is back at this fraction. A held arm then presses with a bounded force instead of the
+    the lag is back at this fraction less the cycle's own advance. (It also yields below this fraction
+    where the lag a cycle on would come within `safety.layer.PREDICTED_YIELD_MARGIN_M` of the brake's,
+    then only that far.) A held arm then presses with a bounded force instead of the
     setpoints running away from it: the tool on its target conductor, which lies up to the scene's
     position uncertainty nearer than surveyed, held the arm back 18-20 mm and braked half the
     trained liveline episodes before."""

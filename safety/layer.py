@@ -35,6 +35,23 @@ PREDICTED_YIELD_MARGIN_M = 0.002
 """A yield made for the next cycle's advance leaves the lag this far short of the brake's."""
 
 
+def held_out_of_limit_buffer(
+    q_pulled: np.ndarray, q_setpoint: np.ndarray, stop_travel_rad: np.ndarray, buffer_rad: float
+) -> np.ndarray:
+    """A yield's positions `q_pulled`, each joint held where its pull would carry the jerk-limited stop
+    (`stop_travel_rad` on from the setpoint's position `q_setpoint`) further into the buffer at the
+    joint limits than the stop already reached.
+
+    The pull is toward the measured arm, which on a braking joint runs ahead of its setpoint: the
+    yield then moved the stop's end forward (4.6 mrad a yield), past the filter's speed bound and
+    look-ahead, which guard the stop of the setpoint as it was. Nine such yields took a `limits`
+    adversary's wrist 1 from 0.02 rad short of the buffer to rest 7e-5 rad short of the limit, and
+    the drive's tracking carried it past."""
+    hi = np.maximum(q_setpoint, Q_MAX_RAD - buffer_rad - stop_travel_rad)
+    lo = np.minimum(q_setpoint, Q_MIN_RAD + buffer_rad - stop_travel_rad)
+    return np.clip(q_pulled, lo, hi)
+
+
 @dataclass(frozen=True)
 class CycleResult:
     setpoint: Setpoint
@@ -112,19 +129,9 @@ class SafetyLayer:
         self._refused_in_row = 0
 
     def _within_limit_buffer(self, q_pulled: np.ndarray, previous: Setpoint) -> np.ndarray:
-        """A yield's positions, each joint held where its pull would carry the setpoint's jerk-limited
-        stop further into the filter's buffer at the joint limits than the stop already reached.
-
-        The pull is toward the measured arm, which on a braking joint runs ahead of its setpoint: the
-        yield then moved the stop's end forward (4.6 mm-rad a yield), past the filter's speed bound and
-        look-ahead, which guard the stop of the setpoint as it was. Nine such yields took a `limits`
-        adversary's wrist 1 from 0.02 rad short of the buffer to rest 7e-5 rad short of the limit, and
-        the drive's tracking carried it past."""
-        buf = self.cfg.position_buffer_rad
+        """`held_out_of_limit_buffer` for this layer's buffer and the setpoint's stop."""
         travel = np.asarray(self._stop_travel(previous.dq_rad_s, previous.ddq_rad_s2), float).ravel()
-        hi = np.maximum(previous.q_rad, Q_MAX_RAD - buf - travel)
-        lo = np.minimum(previous.q_rad, Q_MIN_RAD + buf - travel)
-        return np.clip(q_pulled, lo, hi)
+        return held_out_of_limit_buffer(q_pulled, previous.q_rad, travel, self.cfg.position_buffer_rad)
 
     def _lag_next(self, q_measured: np.ndarray, dq_measured: np.ndarray | None, sp: Setpoint) -> float:
         """The lag one cycle on if the arm and the setpoint both keep their velocities (0 without the
@@ -148,8 +155,10 @@ class SafetyLayer:
     ) -> CycleResult:
         """One cycle. With the measured joint positions, the arm's lag behind the setpoints is checked
         against the tracking budget the monitor relies on: past `tracking_yield_fraction` of it the
-        setpoint yields toward the arm (a held arm), past `tracking_brake_fraction` (the arm pushed, a
-        drive not following) the layer brakes."""
+        setpoint yields toward the arm (a held arm), and with the measured velocities also where the
+        lag a cycle on would come within `PREDICTED_YIELD_MARGIN_M` of the brake's (an arm caught in
+        motion); past `tracking_brake_fraction` (the arm pushed, a drive not following) the layer
+        brakes."""
         t0 = time.perf_counter()
         verified = previous = self.smoother.state
         fr: FilterResult | None = None
@@ -182,7 +191,7 @@ class SafetyLayer:
                 if lag <= yield_m:  # only as far as keeps the next cycle's lag short of the brake's
                     yield_m = brake_m - PREDICTED_YIELD_MARGIN_M
                 keep = max(0.0, yield_m - advance) / lag if lag > 0.0 else 1.0
-                if keep < 1.0:  # else the lag and the setpoint's advance stay within it: nothing to pull
+                if keep < 1.0:  # else a pull would move the setpoint away from the arm: no yield
                     q = np.asarray(q_measured, float)
                     pulled = self._within_limit_buffer(q + keep * (previous.q_rad - q), previous)
                     previous = Setpoint(pulled, previous.dq_rad_s, previous.ddq_rad_s2)

@@ -5,11 +5,20 @@ from hypothesis import strategies as st
 
 from hotstick.core.kinematics import Kinematics
 from hotstick.core.observation import ObservationBuilder
-from hotstick.core.robot import DDDQ_MAX_RAD_S3, DDQ_MAX_RAD_S2, DQ_MAX_RAD_S, HOME_Q_RAD, Q_MAX_RAD, RobotDescription
+from hotstick.core.robot import (
+    DDDQ_MAX_RAD_S3,
+    DDQ_MAX_RAD_S2,
+    DQ_MAX_RAD_S,
+    HOME_Q_RAD,
+    Q_MAX_RAD,
+    Q_MIN_RAD,
+    RobotDescription,
+)
 from hotstick.core.scene import SceneGeometry
 from hotstick.core.smoothing import JerkLimitedSmoother, Setpoint
+from hotstick.safety.cycle_terms import stop_travel_function
 from hotstick.safety.filter import FilterStatus, SafetyConfig, SafetyFilter
-from hotstick.safety.layer import SafetyLayer
+from hotstick.safety.layer import PREDICTED_YIELD_MARGIN_M, SafetyLayer, held_out_of_limit_buffer
 from hotstick.sim.episodes import default_scenario
 
 from .held_out import HERE, held_out_scene, stored_starts
@@ -215,13 +224,15 @@ def test_an_arm_caught_in_motion_makes_the_setpoint_yield_before_the_brake():
         r = lay.step(push, held, np.zeros(6))
         assert not lay.braking, lay.cause
         worst = max(worst, lay.monitor.tracking_error(held, r.setpoint.q_rad))
-    assert worst < brake_m
-    # An arm read on its setpoint but moving fast the other way (the lag would grow as much as if it
-    # were caught) has nothing to pull back: no yield, and no division by its zero lag.
-    sp = lay.smoother.state
-    yields = lay.yields
-    lay.step(np.zeros(6), sp.q_rad, -50 * sp.dq_rad_s - 2.0)
-    assert lay.yields == yields
+    assert worst <= brake_m - PREDICTED_YIELD_MARGIN_M + 1e-3  # held short of the brake, not far short
+    # An arm read on its setpoint, or a little off it, but moving fast the other way (the lag would
+    # grow as much as if it were caught): a pull would move the setpoint away from it. No yield, and
+    # no division by a zero lag.
+    for off in (0.0, 1e-3):
+        sp = lay.smoother.state
+        yields = lay.yields
+        lay.step(np.zeros(6), sp.q_rad + off, -50 * sp.dq_rad_s - 2.0)
+        assert lay.yields == yields and not lay.braking
 
 
 def test_a_joint_accelerating_toward_its_limit_brakes_in_time():
@@ -244,35 +255,56 @@ def test_a_joint_accelerating_toward_its_limit_brakes_in_time():
     assert top > Q_MAX_RAD[5] - 0.1
 
 
-def test_a_yield_does_not_carry_a_braking_joint_into_its_limit_buffer():
+@pytest.mark.parametrize("toward", [1.0, -1.0])
+def test_a_yield_does_not_carry_a_braking_joint_into_its_limit_buffer(toward):
     # A lagging arm makes the setpoint yield toward it, and a braking joint runs ahead of its
     # setpoint: pulled toward the arm, that joint's stop would end further on each yield, past what
     # the filter's speed bound and look-ahead guard (a `limits` adversary so came to rest 7e-5 rad
-    # short of wrist 1's limit, and the drive's tracking carried the joint past it).
+    # short of wrist 1's limit, and the drive's tracking carried the joint past it). Both limits.
     lay = SafetyLayer(
         KIN, SCENE, position_uncertainty_m=SC.position_uncertainty_m, target_conductor=TC, config=TEST_CFG
     )
+    limit = Q_MAX_RAD[5] if toward > 0 else Q_MIN_RAD[5]
     q0 = HOME_Q_RAD.copy()
-    q0[5] = Q_MAX_RAD[5] - 1.0
+    q0[5] = limit - toward * 1.0
     lay.rearm(q0)
     budget = TEST_CFG.tracking_error_m
     lag_m = 0.5 * (TEST_CFG.tracking_yield_fraction + TEST_CFG.tracking_brake_fraction) * budget
     behind = np.zeros(6)
     behind[0] = 0.01
     behind[0] *= lag_m / lay.monitor.tracking_error(q0 + behind, q0)
-    edge = Q_MAX_RAD[5] - TEST_CFG.position_buffer_rad
-    top, sp = -np.inf, lay.smoother.state
+    edge = limit - toward * TEST_CFG.position_buffer_rad
+    deepest, sp = -np.inf, lay.smoother.state
     for k in range(800):
         measured = sp.q_rad.copy()
         measured[0] -= behind[0] * (-1) ** k  # the base off its setpoint by lag_m, to either side
-        measured[5] += 0.02 * (sp.dq_rad_s[5] > 0) * (sp.ddq_rad_s2[5] < 0)  # the braking wrist ahead
-        r = lay.step(np.array([0, 0, 0, 0, 0, DQ_MAX_RAD_S[5]]), measured, sp.dq_rad_s)
+        braking = toward * sp.dq_rad_s[5] > 0 and toward * sp.ddq_rad_s2[5] < 0
+        measured[5] += toward * 0.02 * braking  # the braking wrist ahead of its setpoint
+        r = lay.step(np.array([0, 0, 0, 0, 0, toward * DQ_MAX_RAD_S[5]]), measured, sp.dq_rad_s)
         assert not lay.braking, lay.cause
         sp = r.setpoint
-        top = max(top, sp.q_rad[5])
+        deepest = max(deepest, toward * (sp.q_rad[5] - edge))
     assert lay.yields > 100
     assert abs(sp.dq_rad_s[5]) < 1e-3
-    assert top <= edge + 0.005, f"the setpoint came {top - edge:.4f} rad into the buffer"
+    # The smoother eases its deceleration near its command (a few mrad); the yields add nothing to it.
+    assert deepest <= 0.005, f"the setpoint came {deepest:.4f} rad into the buffer"
+
+
+def test_a_yield_holds_each_joint_out_of_the_buffer_its_stop_had_not_reached():
+    buf = TEST_CFG.position_buffer_rad
+    for toward, limit in ((1.0, Q_MAX_RAD), (-1.0, Q_MIN_RAD)):
+        travel = np.asarray(stop_travel_function()(np.full(6, toward), np.zeros(6)), float).ravel()
+        edge = limit - toward * buf
+        q = edge - travel - toward * 0.01  # each joint's stop ends 0.01 rad short of the buffer
+        pulled = held_out_of_limit_buffer(q + toward * 0.05, q, travel, buf)  # a pull across it
+        np.testing.assert_allclose(pulled + travel, edge, atol=1e-12)  # held at the buffer's edge
+        away = q - toward * 0.05
+        np.testing.assert_array_equal(held_out_of_limit_buffer(away, q, travel, buf), away)
+        inside = np.full(6, limit - toward * 0.5 * buf)  # at rest in the buffer: no pull further in
+        still = np.zeros(6)
+        np.testing.assert_array_equal(held_out_of_limit_buffer(inside + toward * 0.01, inside, still, buf), inside)
+        out = inside - toward * 0.01
+        np.testing.assert_array_equal(held_out_of_limit_buffer(out, inside, still, buf), out)
 
 
 def test_the_filters_stop_displacement_matches_ruckigs_stop():
