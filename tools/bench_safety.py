@@ -10,7 +10,8 @@ timed on the same cycles in one process:
     filter        constraints + the OSQP update and solve (SafetyFilter.filter)
     smoothing     one Ruckig step (JerkLimitedSmoother.step)
     monitor       the setpoint and its jerk-limited stop checked (Monitor.check)
-    whole layer   filter + smoothing + monitor (SafetyLayer.step)
+    whole layer   the tracking check and yield, filter, smoothing, monitor (SafetyLayer.step, given the
+                  recorded measured joint state as the controller gives it)
     every row     the same layer with `SafetyConfig.broad_phase` off (every clearance row evaluated),
                   cycle by cycle alternating with the one above: the peer of the broad phase
     policy        OnnxPolicy.infer of the default-size actor, for comparison
@@ -48,8 +49,9 @@ def _stats(t: np.ndarray) -> str:
 
 
 def _record(episodes: int, seconds: float):
-    """Per episode: the layer, its start, each cycle's (q, v_nom, v_prev, dq, ddq), and the same
-    layer with every row evaluated."""
+    """Per episode: the layer, its start, each cycle's (q, v_nom, v_prev, dq, ddq, measured q, measured
+    dq), and the same layer with every row evaluated. The layer is given the measured joint state, as
+    the controller gives it: the tracking check and the yield are part of its cycle."""
     from hotstick.core.robot import N_JOINTS
     from hotstick.harness.adversaries import LayerPerScene, drive_to_setpoint, nominal_policy
     from hotstick.safety.filter import SafetyConfig
@@ -74,10 +76,19 @@ def _record(episodes: int, seconds: float):
             if i % substeps == 0:
                 v_nom = np.asarray(nominal(task.get_observation(physics)["observation"], i // substeps), float)
             s = layer.smoother.state
+            q_meas, dq_meas = physics.data.qpos[:N_JOINTS].copy(), physics.data.qvel[:N_JOINTS].copy()
             cycles.append(
-                (s.q_rad.copy(), v_nom.copy(), layer.last_command_rad_s.copy(), s.dq_rad_s.copy(), s.ddq_rad_s2.copy())
+                (
+                    s.q_rad.copy(),
+                    v_nom.copy(),
+                    layer.last_command_rad_s.copy(),
+                    s.dq_rad_s.copy(),
+                    s.ddq_rad_s2.copy(),
+                    q_meas,
+                    dq_meas,
+                )
             )
-            r = layer.step(v_nom)
+            r = layer.step(v_nom, q_meas, dq_meas)
             drive_to_setpoint(physics, r.setpoint)
             if layer.braking:
                 break
@@ -123,7 +134,7 @@ def _replay(runs, scheduling: str) -> dict:
     for layer, q0, cycles, peer in runs:
         f = layer.filter
         f.reset()
-        for q, v_nom, v_prev, dq, ddq in cycles:
+        for q, v_nom, v_prev, dq, ddq, _, _ in cycles:
             t0 = time.perf_counter()
             f.cycle_terms(q, v_prev, v_nom, dq, ddq)
             t1 = time.perf_counter()
@@ -138,17 +149,17 @@ def _replay(runs, scheduling: str) -> dict:
         # (every row evaluated) on the same cycles, alternating, so machine noise hits both alike.
         layer.rearm(q0)
         peer.rearm(q0)
-        for _, v_nom, _, _, _ in cycles:
+        for _, v_nom, _, _, _, q_meas, dq_meas in cycles:
             t0 = time.perf_counter()
-            layer.step(v_nom)
+            layer.step(v_nom, q_meas, dq_meas)
             t1 = time.perf_counter()
             _idle()
-            peer.step(v_nom)
+            peer.step(v_nom, q_meas, dq_meas)
             every.append(time.perf_counter() - t1)
             lay.append(t1 - t0)
             _idle()
         layer.rearm(q0)
-        for _, v_nom, _, _, _ in cycles:
+        for _, v_nom, _, _, _, _, _ in cycles:
             prev = layer.smoother.state
             t0 = time.perf_counter()
             _, sp = layer.smoother.step(np.clip(v_nom, -1.0, 1.0))
