@@ -268,8 +268,8 @@ def hil(
         "can": {"fd": bus.fd, "bitrate": bus.bitrate, "data_bitrate": bus.data_bitrate},
         "rejected_frames": sum(r["rejected_frames"] for r in runs),
         "per_episode": [{k: v for k, v in r.items() if k not in ("compute_us", "period_us")} for r in runs],
+        "code_version": version,
     }
-    report["code_version"] = version
     report["invariants_ok"] = report["clearance_violations"] == report["collisions"] == report["limit_violations"] == 0
     atomic_write_text(out / "report.json", json.dumps(report, indent=1, default=float))
     write_plots(out, scenario, episodes[0], bus, cycle_s, load)

@@ -34,11 +34,14 @@ TC = SCENE.conductor_index(SC.episodes[0].target_conductor)
 TEST_CFG = SafetyConfig(time_limit_s=1.0)
 
 
+def new_layer(cfg: SafetyConfig = TEST_CFG) -> SafetyLayer:
+    """A layer of its own for the default liveline scene and target."""
+    return SafetyLayer(KIN, SCENE, position_uncertainty_m=SC.position_uncertainty_m, target_conductor=TC, config=cfg)
+
+
 @pytest.fixture(scope="module")
 def layer():
-    return SafetyLayer(
-        KIN, SCENE, position_uncertainty_m=SC.position_uncertainty_m, target_conductor=TC, config=TEST_CFG
-    )
+    return new_layer()
 
 
 @pytest.fixture(scope="module")
@@ -49,13 +52,7 @@ def qp():
 
 
 def test_a_solver_time_limit_is_a_fallback_then_a_brake():
-    tight = SafetyLayer(
-        KIN,
-        SCENE,
-        position_uncertainty_m=SC.position_uncertainty_m,
-        target_conductor=TC,
-        config=SafetyConfig(time_limit_s=1e-9),
-    )
+    tight = new_layer(SafetyConfig(time_limit_s=1e-9))
     tight.rearm(HOME_Q_RAD)
     r = tight.step(np.full(6, 0.5))
     assert r.braking and "time limit" in r.cause
@@ -188,7 +185,7 @@ def test_a_held_arm_makes_the_setpoint_yield_instead_of_braking(cycle_s, push_ra
     # it and stay within the brake threshold, so the layer keeps running at a bounded lag. At 100 Hz
     # a cycle's advance at full speed (~14 mm here) is more than the band between the yield and the brake.
     cfg = SafetyConfig(time_limit_s=1.0, cycle_s=cycle_s)
-    lay = SafetyLayer(KIN, SCENE, position_uncertainty_m=SC.position_uncertainty_m, target_conductor=TC, config=cfg)
+    lay = new_layer(cfg)
     held = HOME_Q_RAD.copy()
     lay.rearm(held)
     worst = 0.0
@@ -210,7 +207,7 @@ def test_an_arm_caught_in_motion_makes_the_setpoint_yield_before_the_brake():
     # the first cycle and more than the brake's after the second, unless the layer yields where one
     # more cycle's advance would pass the brake's lag.
     cfg = SafetyConfig(time_limit_s=1.0, cycle_s=0.01)
-    lay = SafetyLayer(KIN, SCENE, position_uncertainty_m=SC.position_uncertainty_m, target_conductor=TC, config=cfg)
+    lay = new_layer(cfg)
     lay.rearm(HOME_Q_RAD)
     push = np.array([1.3, 0, 0, 0, 0, 0])
     sp = lay.smoother.state
@@ -239,9 +236,7 @@ def test_a_joint_accelerating_toward_its_limit_brakes_in_time():
     # Full speed asked toward the wrist's upper limit from rest: the smoother lags the command, and
     # the filter must start braking the setpoint while its jerk-limited stop still ends short of the
     # limit (the monitor refused such setpoints before the look-ahead).
-    lay = SafetyLayer(
-        KIN, SCENE, position_uncertainty_m=SC.position_uncertainty_m, target_conductor=TC, config=TEST_CFG
-    )
+    lay = new_layer()
     q0 = HOME_Q_RAD.copy()
     q0[5] = Q_MAX_RAD[5] - 1.0
     lay.rearm(q0)
@@ -261,9 +256,7 @@ def test_a_yield_does_not_carry_a_braking_joint_into_its_limit_buffer(toward):
     # setpoint: pulled toward the arm, that joint's stop would end further on each yield, past what
     # the filter's speed bound and look-ahead guard (a `limits` adversary so came to rest 7e-5 rad
     # short of wrist 1's limit, and the drive's tracking carried the joint past it). Both limits.
-    lay = SafetyLayer(
-        KIN, SCENE, position_uncertainty_m=SC.position_uncertainty_m, target_conductor=TC, config=TEST_CFG
-    )
+    lay = new_layer()
     limit = Q_MAX_RAD[5] if toward > 0 else Q_MIN_RAD[5]
     q0 = HOME_Q_RAD.copy()
     q0[5] = limit - toward * 1.0
@@ -339,7 +332,7 @@ def test_a_monitor_refusal_follows_the_verified_stop_then_latches():
     # sends the next point of the stop (the backup) without latching, and latches the brake after
     # `monitor_backup_cycles` refusals in a row.
     cfg = SafetyConfig(time_limit_s=1.0, monitor_backup_cycles=10)
-    lay = SafetyLayer(KIN, SCENE, position_uncertainty_m=SC.position_uncertainty_m, target_conductor=TC, config=cfg)
+    lay = new_layer(cfg)
     rng = np.random.default_rng(0)
     for _ in range(2000):
         q = HOME_Q_RAD + rng.uniform(-0.5, 0.5, 6)
