@@ -2,13 +2,15 @@
 #   make demo   installs everything and runs the main job on the embedded default
 #   make test   installs everything and runs the test suite
 VENV ?= .venv
+PYTHON ?= python3
 PY := $(VENV)/bin/python
 export MUJOCO_GL ?= egl
 
 .PHONY: demo test lint bench clean
 
 $(VENV)/.installed: pyproject.toml
-	python3 -m venv $(VENV)
+	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info[:2] == (3, 11) else "hotstick needs Python 3.11; $(PYTHON) is " + sys.version.split()[0] + ": make ... PYTHON=python3.11")'
+	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[train,cluster,dev]'
 	touch $@

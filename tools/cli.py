@@ -579,6 +579,17 @@ class HilFaults:
 
 
 @dataclass
+class Train:
+    """Train a policy (PER-DDPG, DDPG or DQN) on a family's task; `hotstick train --help` lists every
+    option, `--config FILE` layers a config file under them, `--resume RUN` continues a run."""
+
+    def run(self) -> int:  # `main` hands `train` to its own parser before this one sees it
+        from hotstick.tools.train_cmd import train_main
+
+        return train_main([])
+
+
+@dataclass
 class Demo:
     """The main job on the embedded default: the shipped liveline policy on the default scenario
     through the HIL harness (virtual CAN, six CiA 402 drives), rendered."""
@@ -803,7 +814,8 @@ class Bench:
 
 
 Command = (
-    Annotated[Demo, tyro.conf.subcommand("demo")]
+    Annotated[Train, tyro.conf.subcommand("train")]
+    | Annotated[Demo, tyro.conf.subcommand("demo")]
     | Annotated[Eval, tyro.conf.subcommand("eval")]
     | Annotated[Sweep, tyro.conf.subcommand("sweep")]
     | Annotated[Export, tyro.conf.subcommand("export")]

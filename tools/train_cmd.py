@@ -28,6 +28,13 @@ def _pop_option(argv: list[str], name: str) -> tuple[str | None, list[str]]:
     return value, out
 
 
+TRAIN_DESCRIPTION = (
+    "Train a policy (PER-DDPG, DDPG or DQN) on a family's task. Also: --config FILE (a TOML file of these "
+    "options, under the flags given here); --resume RUN [--total-steps N] (continue a run "
+    "from its last checkpoint with its recorded config, or train it on to N steps)."
+)
+
+
 def parse_train_options(argv: list[str], base=None, prog: str = "hotstick train", file_keys: set[str] = frozenset()):
     """`hotstick train` options over `base` (the defaults without it), validated: a TrainConfig, or
     ConfigError for a bad value (tyro exits for what it cannot parse). The preset comes first: its
@@ -41,10 +48,10 @@ def parse_train_options(argv: list[str], base=None, prog: str = "hotstick train"
     from hotstick.learn.config import TrainConfig, apply_preset, validate, with_family_defaults
 
     base = base or TrainConfig()
-    cfg = tyro.cli(TrainConfig, args=argv, default=base, prog=prog)
+    cfg = tyro.cli(TrainConfig, args=argv, default=base, prog=prog, description=TRAIN_DESCRIPTION)
     if cfg.preset != "default":  # parse the flags again, over the preset's values
         layered = apply_preset(dataclasses.replace(base, preset=cfg.preset), given=file_keys)
-        cfg = tyro.cli(TrainConfig, args=argv, default=layered, prog=prog)
+        cfg = tyro.cli(TrainConfig, args=argv, default=layered, prog=prog, description=TRAIN_DESCRIPTION)
     return validate(with_family_defaults(cfg))
 
 

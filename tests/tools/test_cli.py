@@ -3,6 +3,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from hotstick.core.scenario import load_scenario
 from hotstick.tools.cli import main
@@ -158,3 +159,14 @@ def test_generate_and_eval_take_a_start_kind(tmp_path, capsys):
     assert r["start"] == "stowed" and r["episode_time_limit_s"] == 20.0
     assert sum(r["starts"].values()) == 2 and "in ready envelope" not in r["starts"]
     assert "stowed starts" in capsys.readouterr().out
+
+
+def test_help_lists_train_and_train_help_names_config_and_resume(capsys):
+    # `train` has its own parser (a config file under the flags); the top-level help still lists it.
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    assert "train" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    out = capsys.readouterr().out
+    assert "--config FILE" in out and "--resume RUN" in out
