@@ -49,7 +49,6 @@ ALLOWED = {
         "core",
         "sim",
         "numpy",
-        "casadi",
         "mujoco",
         "dm_control",
         "dm_env",
@@ -69,11 +68,10 @@ ALLOWED = {
         "onnxruntime",
         "tensorboard",
         "matplotlib",
-        "cpprb",
         "scipy",
     },
     "safety": {"core", "safety", "numpy", "casadi", "osqp", "ruckig", "scipy"},  # scipy.sparse: OSQP's input
-    "deploy": {"core", "safety", "deploy", "numpy", "onnxruntime", "can", "canopen", "cantools"},
+    "deploy": {"core", "safety", "deploy", "numpy", "onnxruntime", "can", "canopen"},
     # The harness joins the stages to check them; of learn it takes the loaders and the evaluation.
     "harness": {
         "core",

@@ -584,9 +584,7 @@ class Train:
     option, `--config FILE` layers a config file under them, `--resume RUN` continues a run."""
 
     def run(self) -> int:  # `main` hands `train` to its own parser before this one sees it
-        from hotstick.tools.train_cmd import train_main
-
-        return train_main([])
+        raise ValueError("hotstick train is parsed by its own handler (tools/train_cmd.py)")
 
 
 @dataclass

@@ -35,7 +35,13 @@ TRAIN_DESCRIPTION = (
 )
 
 
-def parse_train_options(argv: list[str], base=None, prog: str = "hotstick train", file_keys: set[str] = frozenset()):
+def parse_train_options(
+    argv: list[str],
+    base=None,
+    prog: str = "hotstick train",
+    file_keys: set[str] = frozenset(),
+    description: str | None = None,
+):
     """`hotstick train` options over `base` (the defaults without it), validated: a TrainConfig, or
     ConfigError for a bad value (tyro exits for what it cannot parse). The preset comes first: its
     values go under `base` except for `file_keys` (what the config file set), and the flags are
@@ -48,10 +54,10 @@ def parse_train_options(argv: list[str], base=None, prog: str = "hotstick train"
     from hotstick.learn.config import TrainConfig, apply_preset, validate, with_family_defaults
 
     base = base or TrainConfig()
-    cfg = tyro.cli(TrainConfig, args=argv, default=base, prog=prog, description=TRAIN_DESCRIPTION)
+    cfg = tyro.cli(TrainConfig, args=argv, default=base, prog=prog, description=description)
     if cfg.preset != "default":  # parse the flags again, over the preset's values
         layered = apply_preset(dataclasses.replace(base, preset=cfg.preset), given=file_keys)
-        cfg = tyro.cli(TrainConfig, args=argv, default=layered, prog=prog, description=TRAIN_DESCRIPTION)
+        cfg = tyro.cli(TrainConfig, args=argv, default=layered, prog=prog, description=description)
     return validate(with_family_defaults(cfg))
 
 
@@ -112,7 +118,7 @@ def train_main(argv: list[str]) -> int:
             cfg, extend_to = _resume_options(Path(resume), config_path, argv)
         else:
             base, file_keys = read_config_file(Path(config_path)) if config_path else (TrainConfig(), set())
-            cfg = parse_train_options(argv, base, file_keys=file_keys)
+            cfg = parse_train_options(argv, base, file_keys=file_keys, description=TRAIN_DESCRIPTION)
     except ConfigError as exc:
         print(f"hotstick: {exc}", file=sys.stderr)
         return 2

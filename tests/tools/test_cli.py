@@ -165,7 +165,7 @@ def test_help_lists_train_and_train_help_names_config_and_resume(capsys):
     # `train` has its own parser (a config file under the flags); the top-level help still lists it.
     with pytest.raises(SystemExit):
         main(["--help"])
-    assert "train" in capsys.readouterr().out
+    assert "{train," in capsys.readouterr().out
     with pytest.raises(SystemExit):
         main(["train", "--help"])
     out = capsys.readouterr().out
