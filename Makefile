@@ -2,7 +2,7 @@
 #   make demo   installs everything and runs the main job on the embedded default
 #   make test   installs everything and runs the test suite
 VENV ?= .venv
-PYTHON := $(or $(strip $(PYTHON)),python3)
+override PYTHON := $(or $(strip $(PYTHON)),python3)
 PY := $(VENV)/bin/python
 export MUJOCO_GL ?= egl
 
