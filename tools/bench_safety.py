@@ -32,10 +32,23 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from hotstick.tools.bench_common import MachineWatch, write_bench_json
+
+
+class Cycle(NamedTuple):
+    """One recorded cycle: the filter's inputs, and the measured joint state the layer was given."""
+
+    q: np.ndarray
+    v_nom: np.ndarray
+    v_prev: np.ndarray
+    dq: np.ndarray
+    ddq: np.ndarray
+    q_measured: np.ndarray
+    dq_measured: np.ndarray
 
 
 def _idle() -> None:
@@ -78,7 +91,7 @@ def _record(episodes: int, seconds: float):
             s = layer.smoother.state
             q_meas, dq_meas = physics.data.qpos[:N_JOINTS].copy(), physics.data.qvel[:N_JOINTS].copy()
             cycles.append(
-                (
+                Cycle(
                     s.q_rad.copy(),
                     v_nom.copy(),
                     layer.last_command_rad_s.copy(),
@@ -134,11 +147,11 @@ def _replay(runs, scheduling: str) -> dict:
     for layer, q0, cycles, peer in runs:
         f = layer.filter
         f.reset()
-        for q, v_nom, v_prev, dq, ddq, _, _ in cycles:
+        for c in cycles:
             t0 = time.perf_counter()
-            f.cycle_terms(q, v_prev, v_nom, dq, ddq)
+            f.cycle_terms(c.q, c.v_prev, c.v_nom, c.dq, c.ddq)
             t1 = time.perf_counter()
-            r = f.filter(q, v_nom, v_prev, dq, ddq)
+            r = f.filter(c.q, c.v_nom, c.v_prev, c.dq, c.ddq)
             t2 = time.perf_counter()
             cons.append(t1 - t0)
             filt.append(t2 - t1)
@@ -149,20 +162,20 @@ def _replay(runs, scheduling: str) -> dict:
         # (every row evaluated) on the same cycles, alternating, so machine noise hits both alike.
         layer.rearm(q0)
         peer.rearm(q0)
-        for _, v_nom, _, _, _, q_meas, dq_meas in cycles:
+        for c in cycles:
             t0 = time.perf_counter()
-            layer.step(v_nom, q_meas, dq_meas)
+            layer.step(c.v_nom, c.q_measured, c.dq_measured)
             t1 = time.perf_counter()
             _idle()
-            peer.step(v_nom, q_meas, dq_meas)
+            peer.step(c.v_nom, c.q_measured, c.dq_measured)
             every.append(time.perf_counter() - t1)
             lay.append(t1 - t0)
             _idle()
         layer.rearm(q0)
-        for _, v_nom, _, _, _, _, _ in cycles:
+        for c in cycles:
             prev = layer.smoother.state
             t0 = time.perf_counter()
-            _, sp = layer.smoother.step(np.clip(v_nom, -1.0, 1.0))
+            _, sp = layer.smoother.step(np.clip(c.v_nom, -1.0, 1.0))
             t1 = time.perf_counter()
             layer.monitor.check(sp, prev)
             t2 = time.perf_counter()
