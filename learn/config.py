@@ -117,6 +117,11 @@ class TrainConfig:
     """Failed episodes kept for revisits, the oldest dropped first."""
     revisit_tries: int = 3
     """Further failures after which a revisited episode leaves the pool (it also leaves on a success)."""
+    near_hazard_starts: float = 0.0
+    """Chance that a training episode's ready start is drawn again until its nearest hazard lies within
+    `near_hazard_band_m` (`learn.near_hazard`); 0: off."""
+    near_hazard_band_m: tuple[float, float] = (0.0, 0.15)
+    """Nearest-hazard distances, low and high in metres, a redrawn start lies between."""
     eval_every_episodes: int = 250
     """Evaluate the deterministic policy every this many training episodes."""
     eval_episodes: int = 30
@@ -188,6 +193,10 @@ class ConfigError(ValueError):
     """A config file or override that names something TrainConfig does not have, or a bad value."""
 
 
+TUPLE_FIELDS = {"hidden", "near_hazard_band_m"}
+"""Fields a TOML or JSON file gives as lists."""
+
+
 def load_config_file(path: Path, base: TrainConfig | None = None) -> TrainConfig:
     """TrainConfig from a TOML file: every key must be a field; unknown keys are refused by name."""
     return read_config_file(path, base)[0]
@@ -205,8 +214,8 @@ def read_config_file(path: Path, base: TrainConfig | None = None) -> tuple[Train
     unknown = sorted(set(raw) - names)
     if unknown:
         raise ConfigError(f"{path}: unknown key(s) {', '.join(unknown)}; valid keys: {', '.join(sorted(names))}")
-    if "hidden" in raw:
-        raw["hidden"] = tuple(raw["hidden"])
+    for key in TUPLE_FIELDS & set(raw):
+        raw[key] = tuple(raw[key])
     if "out" in raw:
         raw["out"] = Path(raw["out"])
     return validate(dataclasses.replace(base or TrainConfig(), **raw)), set(raw)
@@ -257,6 +266,17 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         )
     if cfg.revisit_failures > 0 and cfg.mode != "random":
         raise ConfigError(f"revisit_failures = {cfg.revisit_failures}: revisits are for --mode random, not {cfg.mode}")
+    lo, hi = cfg.near_hazard_band_m
+    if not 0 <= cfg.near_hazard_starts <= 1 or not 0 <= lo < hi:
+        raise ConfigError(
+            "near_hazard_starts must be in [0, 1] and near_hazard_band_m a low and a high with 0 <= low < high "
+            f"({cfg.near_hazard_starts}, {cfg.near_hazard_band_m})"
+        )
+    if cfg.near_hazard_starts > 0 and (cfg.mode != "random" or cfg.start != "ready"):
+        raise ConfigError(
+            f"near_hazard_starts = {cfg.near_hazard_starts}: redraws ready starts of --mode random, "
+            f"not --mode {cfg.mode} --start {cfg.start}"
+        )
     if cfg.approach_slowdown_m < 0 or not 0 < cfg.approach_floor <= 1:
         raise ConfigError(
             "approach_slowdown_m must be >= 0 and approach_floor in (0, 1] "
@@ -280,7 +300,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
 def to_jsonable(cfg: TrainConfig) -> dict[str, Any]:
     d = dataclasses.asdict(cfg)
     d["out"] = str(d["out"])
-    d["hidden"] = list(d["hidden"])
+    for key in TUPLE_FIELDS:
+        d[key] = list(d[key])
     return d
 
 
@@ -306,5 +327,6 @@ def from_jsonable(d: dict[str, Any]) -> TrainConfig:
     """A recorded config; an option it does not name predates it and takes `BEFORE_THE_OPTION`'s value."""
     d = {**BEFORE_THE_OPTION, **d}
     d["out"] = Path(d["out"])
-    d["hidden"] = tuple(d["hidden"])
+    for key in TUPLE_FIELDS & set(d):
+        d[key] = tuple(d[key])
     return TrainConfig(**d)

@@ -1,0 +1,79 @@
+"""Training starts near a hazard: more of the run spent where a ready start leaves little room.
+
+On the liveline family half of a policy's collisions come in its first ten control steps, and the
+nearer its start to a hazard, the likelier a collision: 9.6 % of starts within 0.1 m of one, 2.9 %
+beyond 0.2 m, for a policy that collides in 4.5 % overall (docs/results.md). Drawn uniformly from the
+ready envelope, two starts in five lie within 0.2 m of a hazard. `NearHazardStarts` wraps the
+family's source: with probability `p` an episode keeps its scene and target and has its start drawn
+again from the same ready envelope, kept only when its nearest hazard lies within `band_m`. Every start
+it gives is one the envelope can give (free of contact and clearance); only the mix changes.
+Evaluation never sees it: it only wraps the training source.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+
+from hotstick.core.robot import N_JOINTS
+from hotstick.core.scenario import Episode, Scenario
+from hotstick.sim.episodes import EpisodeSource
+from hotstick.sim.families import EpisodeSampler
+from hotstick.sim.task import nearest_hazard_m
+
+
+def hazard_gap_m(sampler: EpisodeSampler, q: np.ndarray) -> float:
+    """The start's room, as evaluation bins it (`sim.task.nearest_hazard_m`): the nearest conductor's
+    margin to the minimum approach distance, obstacle or ground past the upper arm."""
+    _, clear = sampler.obs.build(q, np.zeros(N_JOINTS), np.zeros(3), -1)
+    return nearest_hazard_m(clear)
+
+
+class NearHazardStarts:
+    """An `EpisodeSource` that, with probability `p`, redraws an episode of `inner` from a ready start
+    whose hazard gap (`hazard_gap_m`) lies in `band_m`; it keeps the episode as it was when `tries`
+    draws find none."""
+
+    def __init__(
+        self, inner: EpisodeSource, family: str, p: float, band_m: tuple[float, float], tries: int = 200
+    ) -> None:
+        if not 0.0 <= p <= 1.0:
+            raise ValueError(f"p = {p}: the chance of a near-hazard start must be in [0, 1]")
+        lo, hi = band_m
+        if not 0.0 <= lo < hi:
+            raise ValueError(f"band_m = {band_m}: needs 0 <= low < high")
+        self.inner, self.family, self.p, self.band_m, self.tries = inner, family, p, (lo, hi), tries
+        self._sampler: EpisodeSampler | None = None
+        self.redrawn = 0
+        """Episodes given a near-hazard start, for the logs."""
+        self.missed = 0
+        """Episodes where `tries` draws found no start in the band, kept as drawn."""
+
+    def _sampler_for(self, scenario: Scenario) -> EpisodeSampler:
+        if self._sampler is None or self._sampler.scenario is not scenario:
+            self._sampler = EpisodeSampler(scenario, self.family)  # a scene lasts several episodes
+        return self._sampler
+
+    def next(self, rng: np.random.RandomState) -> tuple[Scenario, Episode]:
+        scenario, episode = self.inner.next(rng)
+        if rng.random_sample() >= self.p:
+            return scenario, episode
+        sampler = self._sampler_for(scenario)
+        g = np.random.default_rng(int(rng.randint(0, 2**31 - 1)))
+        lo, hi = self.band_m
+        for _ in range(self.tries):
+            q = sampler.sample_start(g, tries=50)
+            if q is not None and lo <= hazard_gap_m(sampler, q) <= hi:
+                self.redrawn += 1
+                return scenario, dataclasses.replace(episode, q0_rad=q)
+        self.missed += 1
+        return scenario, episode
+
+    def state(self) -> dict[str, Any]:
+        return {"inner": self.inner.state(), "redrawn": self.redrawn, "missed": self.missed}
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        self.inner.load_state(state["inner"])
+        self.redrawn, self.missed = int(state["redrawn"]), int(state["missed"])
