@@ -120,8 +120,9 @@ class TrainConfig:
     near_hazard_starts: float = 0.0
     """Chance that a training episode's ready start is drawn again until its nearest hazard lies within
     `near_hazard_band_m` (`learn.near_hazard`); 0: off."""
-    near_hazard_band_m: tuple[float, float] = (0.0, 0.15)
-    """Nearest-hazard distances, low and high in metres, a redrawn start lies between."""
+    near_hazard_band_m: tuple[float, float] = (0.0, 0.1)
+    """Distances of the nearest hazard to an arm link or the tool, low and high in metres, a redrawn
+    start lies between (`learn.near_hazard.hazard_gap_m`)."""
     eval_every_episodes: int = 250
     """Evaluate the deterministic policy every this many training episodes."""
     eval_episodes: int = 30

@@ -1,9 +1,11 @@
 """Training starts near a hazard: more of the run spent where a ready start leaves little room.
 
-On the liveline family half of a policy's collisions come in its first ten control steps, and the
-nearer its start to a hazard, the likelier a collision: 9.6 % of starts within 0.1 m of one, 2.9 %
-beyond 0.2 m, for a policy that collides in 4.5 % overall (docs/results.md). Drawn uniformly from the
-ready envelope, two starts in five lie within 0.2 m of a hazard. `NearHazardStarts` wraps the
+On the liveline family half of a policy's collisions come in its first ten control steps, nearly all
+of them the insulated tool against the cross-arm, an insulator or a conductor that is not its target;
+and the nearer an arm link starts to a hazard, the likelier a collision: 9.6 % of starts within 0.1 m
+of one, 2.9 % beyond 0.2 m, for a policy that collides in 4.5 % overall (docs/results.md). Drawn
+uniformly from the ready envelope, three starts in ten have an arm link or the tool within 0.1 m of a
+hazard. `NearHazardStarts` wraps the
 family's source: with probability `p` an episode keeps its scene and target and has its start drawn
 again from the same ready envelope, kept only when its nearest hazard lies within `band_m`. Every start
 it gives is one the envelope can give (free of contact and clearance); only the mix changes.
@@ -17,18 +19,23 @@ from typing import Any
 
 import numpy as np
 
+from hotstick.core.observation import N_ARM
 from hotstick.core.robot import N_JOINTS
 from hotstick.core.scenario import Episode, Scenario
 from hotstick.sim.episodes import EpisodeSource
 from hotstick.sim.families import EpisodeSampler
 from hotstick.sim.task import nearest_hazard_m
 
+TOOL_CAPSULE = N_ARM
+"""The insulated tool's entry in `Clearances.obstacle_distance_m`, after the arm's links."""
+
 
 def hazard_gap_m(sampler: EpisodeSampler, q: np.ndarray) -> float:
-    """The start's room, as evaluation bins it (`sim.task.nearest_hazard_m`): the nearest conductor's
-    margin to the minimum approach distance, obstacle or ground past the upper arm."""
+    """The room at q: the nearest hazard of an arm link as evaluation bins starts
+    (`sim.task.nearest_hazard_m`: a conductor's minimum approach distance, an obstacle, the ground
+    past the upper arm), or the tool's distance to an obstacle or the ground, whichever is nearer."""
     _, clear = sampler.obs.build(q, np.zeros(N_JOINTS), np.zeros(3), -1)
-    return nearest_hazard_m(clear)
+    return min(nearest_hazard_m(clear), float(clear.obstacle_distance_m[TOOL_CAPSULE]))
 
 
 class NearHazardStarts:
