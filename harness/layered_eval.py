@@ -14,7 +14,7 @@ import numpy as np
 
 from hotstick.harness.adversaries import LayerPerScene
 from hotstick.harness.verify import run_episode
-from hotstick.learn.evaluate import EpisodeRecord, scene_number
+from hotstick.learn.evaluate import EpisodeRecord, scene_number, start_tool_clearance_m
 from hotstick.safety.filter import SafetyConfig
 from hotstick.sim.episodes import EpisodeSource
 from hotstick.sim.task import Outcome, TaskConfig, make_env
@@ -44,8 +44,10 @@ def evaluate_through_layer(
     records: list[EpisodeRecord] = []
     scenes: list = []
     started = [""]
+    tool_start_m = [float("inf")]
 
     def reset(task) -> None:
+        tool_start_m[0] = start_tool_clearance_m(task)
         started[0] = on_reset(task) if on_reset is not None else ""
 
     for k in range(n):
@@ -69,6 +71,7 @@ def evaluate_through_layer(
                 duration_s=c.physics_steps * env.physics.timestep(),
                 start=started[0],
                 stop=stop,
+                start_tool_clearance_m=tool_start_m[0],
             )
         )
         if progress:

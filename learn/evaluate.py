@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hotstick.core.observation import N_ARM
 from hotstick.sim.episodes import EpisodeSource
 from hotstick.sim.task import Outcome, TaskConfig, make_env
 
@@ -48,6 +49,17 @@ class EpisodeRecord:
     stop: str = ""
     """Through the safety layer: the cause of a stop that ended the episode short of the target
     (`SafetyLayer.cause`), empty otherwise."""
+    start_tool_clearance_m: float = float("inf")
+    """How near the start pose holds the insulated tool to an obstacle or the ground (`start_tool_clearance_m`)."""
+
+
+def start_tool_clearance_m(task) -> float:
+    """The tool's surface distance to the nearest obstacle or the ground at the episode's start pose,
+    in the true scene (`LiveLineReach.true_clearances`); +inf for a scene without a tool. Kept beside
+    the arm's `start_clearance_m`, which leaves the tool out: early liveline collisions are the tool's."""
+    if task.scenario.tool is None:
+        return float("inf")
+    return float(task.true_clearances(task.episode.q0_rad).obstacle_distance_m[N_ARM])
 
 
 STEP_BINS = ((1, 10), (11, 30), (31, None))
@@ -85,6 +97,7 @@ def run_episodes(
     scenes: list = []
     for k in range(n):
         ts = env.reset()
+        tool_start_m = start_tool_clearance_m(env.task)  # before a staged start moves the arm
         start = on_reset(env.task) if on_reset is not None else ""
         scene = scene_number(scenes, env.task.scenario)
         ret, steps = 0.0, 0
@@ -107,6 +120,7 @@ def run_episodes(
                 scene,
                 steps * env.control_timestep(),
                 start,
+                start_tool_clearance_m=tool_start_m,
             )
         )
         if progress:
@@ -142,6 +156,7 @@ def summarize(recs: list[EpisodeRecord]) -> dict:
         "min_obstacle_distance_m": float(min(r.min_obstacle_m for r in recs)) if recs else 0.0,
         "collisions": _collisions(recs),
         "by_start_clearance": _by_start_clearance(recs),
+        "by_start_tool_clearance": _by_start_clearance(recs, tool=True),
         "worst_scenes": _worst_scenes(recs),
         # One letter an episode, in order (s success, c collision, v clearance, i incomplete): with the
         # same --seed two reports meet the same episodes, so they compare episode by episode.
@@ -202,13 +217,17 @@ def _worst_scenes(recs: list[EpisodeRecord]) -> dict:
     return {"scenes": len(by_scene), "worst": failed[:WORST_SCENES]}
 
 
-def _by_start_clearance(recs: list[EpisodeRecord]) -> dict:
-    """Rates by how near the start pose is to a hazard, keyed "lo-hi" in metres (the last "lo+")."""
+def _by_start_clearance(recs: list[EpisodeRecord], tool: bool = False) -> dict:
+    """Rates by how near the start pose is to a hazard, keyed "lo-hi" in metres (the last "lo+"): the
+    arm's nearest hazard, or with `tool` the tool's nearest obstacle (empty when no episode has a tool)."""
+    if tool and not any(np.isfinite(r.start_tool_clearance_m) for r in recs):
+        return {}
     edges = START_CLEARANCE_BINS_M
     names = [f"{lo:g}-{hi:g}" for lo, hi in itertools.pairwise(edges)] + [f"{edges[-1]:g}+"]
     binned: list[list[EpisodeRecord]] = [[] for _ in names]
     for r in recs:  # by the upper edges: anything below the second edge lands in the first bin
-        binned[bisect.bisect_right(edges[1:], r.start_clearance_m)].append(r)
+        gap = r.start_tool_clearance_m if tool else r.start_clearance_m
+        binned[bisect.bisect_right(edges[1:], gap)].append(r)
     return {name: _rates(b) for name, b in zip(names, binned)}
 
 
@@ -241,14 +260,15 @@ def markdown_table(summary: dict, title: str = "") -> str:
         top = ", ".join(f"{pair} {n}" for pair, n in list(hits["by_contact"].items())[:5])
         steps = ", ".join(f"{name}: {n}" for name, n in hits["by_step"].items())
         lines.append(f"collisions by contact: {top}; by step: {steps}")
-    starts = summary.get("by_start_clearance", {})
-    if starts:
-        parts = [
-            f"{name} m: {s['episodes']} episodes, {100 * s['collision_rate']:.1f} % collision"
-            for name, s in starts.items()
-            if s["episodes"]
-        ]
-        lines.append("by start clearance: " + "; ".join(parts))
+    for key, label in (("by_start_clearance", "by start clearance"), ("by_start_tool_clearance", "by the tool's")):
+        starts = summary.get(key, {})
+        if starts:
+            parts = [
+                f"{name} m: {s['episodes']} episodes, {100 * s['collision_rate']:.1f} % collision"
+                for name, s in starts.items()
+                if s["episodes"]
+            ]
+            lines.append(f"{label}: " + "; ".join(parts))
     scenes = summary.get("worst_scenes", {})
     if scenes.get("scenes", 0) > 1 and scenes["worst"]:
         parts = [

@@ -1,3 +1,5 @@
+import dataclasses
+
 import numpy as np
 
 from hotstick.learn.evaluate import EpisodeRecord, markdown_table, run_episodes, summarize
@@ -57,6 +59,21 @@ def test_rates_are_reported_by_how_near_the_start_pose_is_to_a_hazard():
     assert "by start clearance: 0-0.05 m: 2 episodes, 50.0 % collision; 0.05-0.1 m: 1 episodes" in markdown_table(
         summarize(recs)
     )
+    assert summarize(recs)["by_start_tool_clearance"] == {}  # no episode with a tool
+    with_tool = [dataclasses.replace(r, start_tool_clearance_m=0.5 - r.start_clearance_m) for r in recs]
+    tool_bins = summarize(with_tool)["by_start_tool_clearance"]
+    assert [b["episodes"] for b in tool_bins.values()] == [1, 0, 0, 5]
+    assert tool_bins["0-0.05"]["success_rate"] == 1.0  # 0.5 - 0.5: the last start's
+    assert "by the tool's: 0-0.05 m: 1 episodes, 0.0 % collision" in markdown_table(summarize(with_tool))
+
+
+def test_the_tools_start_clearance_is_recorded_for_a_scene_with_a_tool():
+    source = FixedEpisode(default_scenario("liveline"), 0)
+    config = dataclasses.replace(TaskConfig(sim2real=NO_RANDOMIZATION), time_limit_s=0.2)
+    rec = run_episodes(lambda obs: np.zeros(6), source, 1, config, seed=0)[0]
+    assert 0.0 < rec.start_tool_clearance_m < 5.0
+    paper = run_episodes(lambda obs: np.zeros(6), FixedEpisode(default_scenario("paper"), 0), 1, config, seed=0)[0]
+    assert paper.start_tool_clearance_m == float("inf")
 
 
 def test_the_report_names_the_scenes_that_hold_the_failures():
