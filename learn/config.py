@@ -267,8 +267,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         )
     if cfg.revisit_failures > 0 and cfg.mode != "random":
         raise ConfigError(f"revisit_failures = {cfg.revisit_failures}: revisits are for --mode random, not {cfg.mode}")
-    lo, hi = cfg.near_hazard_band_m
-    if not 0 <= cfg.near_hazard_starts <= 1 or not 0 <= lo < hi:
+    band = tuple(cfg.near_hazard_band_m)
+    if not 0 <= cfg.near_hazard_starts <= 1 or len(band) != 2 or not 0 <= band[0] < band[1]:
         raise ConfigError(
             "near_hazard_starts must be in [0, 1] and near_hazard_band_m a low and a high with 0 <= low < high "
             f"({cfg.near_hazard_starts}, {cfg.near_hazard_band_m})"

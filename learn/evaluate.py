@@ -50,13 +50,14 @@ class EpisodeRecord:
     """Through the safety layer: the cause of a stop that ended the episode short of the target
     (`SafetyLayer.cause`), empty otherwise."""
     start_tool_clearance_m: float = float("inf")
-    """How near the start pose holds the insulated tool to an obstacle or the ground (`start_tool_clearance_m`)."""
+    """How near the start pose holds the insulated tool to an obstacle, the ground or a conductor not
+    its target (`start_tool_clearance_m`)."""
 
 
 def start_tool_clearance_m(task) -> float:
-    """The tool's surface distance to the nearest obstacle or the ground at the episode's start pose,
-    in the true scene (`LiveLineReach.true_clearances`); +inf for a scene without a tool. Kept beside
-    the arm's `start_clearance_m`, which leaves the tool out: early liveline collisions are the tool's."""
+    """The tool's surface distance to the nearest obstacle, the ground or conductor other than its
+    target at the episode's start pose, in the true scene (`LiveLineReach.true_clearances`); +inf for
+    a scene without a tool. Kept beside the arm's `start_clearance_m`, which leaves the tool out."""
     if task.scenario.tool is None:
         return float("inf")
     return float(task.true_clearances(task.episode.q0_rad).obstacle_distance_m[N_ARM])
@@ -260,7 +261,10 @@ def markdown_table(summary: dict, title: str = "") -> str:
         top = ", ".join(f"{pair} {n}" for pair, n in list(hits["by_contact"].items())[:5])
         steps = ", ".join(f"{name}: {n}" for name, n in hits["by_step"].items())
         lines.append(f"collisions by contact: {top}; by step: {steps}")
-    for key, label in (("by_start_clearance", "by start clearance"), ("by_start_tool_clearance", "by the tool's")):
+    for key, label in (
+        ("by_start_clearance", "by start clearance"),
+        ("by_start_tool_clearance", "by the tool's start clearance"),
+    ):
         starts = summary.get(key, {})
         if starts:
             parts = [

@@ -1,15 +1,10 @@
 """Training starts near a hazard: more of the run spent where a ready start leaves little room.
 
-On the liveline family half of a policy's collisions come in its first ten control steps, nearly all
-of them the insulated tool against the cross-arm, an insulator or a conductor that is not its target;
-and the nearer an arm link starts to a hazard, the likelier a collision: 9.6 % of starts within 0.1 m
-of one, 2.9 % beyond 0.2 m, for a policy that collides in 4.5 % overall (docs/results.md). Drawn
-uniformly from the ready envelope, three starts in ten have an arm link or the tool within 0.1 m of a
-hazard. `NearHazardStarts` wraps the
-family's source: with probability `p` an episode keeps its scene and target and has its start drawn
-again from the same ready envelope, kept only when its nearest hazard lies within `band_m`. Every start
-it gives is one the envelope can give (free of contact and clearance); only the mix changes.
-Evaluation never sees it: it only wraps the training source.
+`NearHazardStarts` wraps the family's source: with probability `p` an episode keeps its scene and
+target and has its start drawn again from the same ready envelope, kept only when an arm link or the
+tool lies within `band_m` of a hazard. Every start it gives is one the envelope can give (free of
+contact and clearance); only the mix changes. Evaluation never sees it: it only wraps the training
+source. docs/results.md ("With starts near hazards") has what it did to the liveline recipe.
 """
 
 from __future__ import annotations
@@ -30,11 +25,12 @@ TOOL_CAPSULE = N_ARM
 """The insulated tool's entry in `Clearances.obstacle_distance_m`, after the arm's links."""
 
 
-def hazard_gap_m(sampler: EpisodeSampler, q: np.ndarray) -> float:
+def hazard_gap_m(sampler: EpisodeSampler, q: np.ndarray, target_conductor: int) -> float:
     """The room at q: the nearest hazard of an arm link as evaluation bins starts
     (`sim.task.nearest_hazard_m`: a conductor's minimum approach distance, an obstacle, the ground
-    past the upper arm), or the tool's distance to an obstacle or the ground, whichever is nearer."""
-    _, clear = sampler.obs.build(q, np.zeros(N_JOINTS), np.zeros(3), -1)
+    past the upper arm), or the tool's distance to an obstacle, the ground or a conductor other than
+    `target_conductor` (an index of the sampler's scene, -1 for none), whichever is nearer."""
+    _, clear = sampler.obs.build(q, np.zeros(N_JOINTS), np.zeros(3), target_conductor)
     return min(nearest_hazard_m(clear), float(clear.obstacle_distance_m[TOOL_CAPSULE]))
 
 
@@ -54,7 +50,7 @@ class NearHazardStarts:
         self.inner, self.family, self.p, self.band_m, self.tries = inner, family, p, (lo, hi), tries
         self._sampler: EpisodeSampler | None = None
         self.redrawn = 0
-        """Episodes given a near-hazard start, for the logs."""
+        """Episodes given a near-hazard start (kept in the checkpoint with the source's state)."""
         self.missed = 0
         """Episodes where `tries` draws found no start in the band, kept as drawn."""
 
@@ -70,9 +66,10 @@ class NearHazardStarts:
         sampler = self._sampler_for(scenario)
         g = np.random.default_rng(int(rng.randint(0, 2**31 - 1)))
         lo, hi = self.band_m
+        target = sampler.scene.conductor_index(episode.target_conductor)  # the tool may touch its own line
         for _ in range(self.tries):
             q = sampler.sample_start(g, tries=50)
-            if q is not None and lo <= hazard_gap_m(sampler, q) <= hi:
+            if q is not None and lo <= hazard_gap_m(sampler, q, target) <= hi:
                 self.redrawn += 1
                 return scenario, dataclasses.replace(episode, q0_rad=q)
         self.missed += 1

@@ -2,9 +2,10 @@ import dataclasses
 
 import numpy as np
 
+from hotstick.core.observation import N_ARM
 from hotstick.learn.evaluate import EpisodeRecord, markdown_table, run_episodes, summarize
 from hotstick.sim.episodes import FamilyEpisodes, FixedEpisode, default_scenario
-from hotstick.sim.task import NO_RANDOMIZATION, Outcome, TaskConfig
+from hotstick.sim.task import NO_RANDOMIZATION, Outcome, TaskConfig, make_env
 
 
 def test_collisions_are_reported_by_contact_and_by_step():
@@ -64,14 +65,18 @@ def test_rates_are_reported_by_how_near_the_start_pose_is_to_a_hazard():
     tool_bins = summarize(with_tool)["by_start_tool_clearance"]
     assert [b["episodes"] for b in tool_bins.values()] == [1, 0, 0, 5]
     assert tool_bins["0-0.05"]["success_rate"] == 1.0  # 0.5 - 0.5: the last start's
-    assert "by the tool's: 0-0.05 m: 1 episodes, 0.0 % collision" in markdown_table(summarize(with_tool))
+    table = markdown_table(summarize(with_tool))
+    assert "by the tool's start clearance: 0-0.05 m: 1 episodes, 0.0 % collision" in table
 
 
 def test_the_tools_start_clearance_is_recorded_for_a_scene_with_a_tool():
     source = FixedEpisode(default_scenario("liveline"), 0)
     config = dataclasses.replace(TaskConfig(sim2real=NO_RANDOMIZATION), time_limit_s=0.2)
+    env = make_env(source, config, seed=0)
+    env.reset()
+    expected = env.task.true_clearances(env.task.episode.q0_rad).obstacle_distance_m[N_ARM]
     rec = run_episodes(lambda obs: np.zeros(6), source, 1, config, seed=0)[0]
-    assert 0.0 < rec.start_tool_clearance_m < 5.0
+    assert 0.0 < rec.start_tool_clearance_m < 5.0 and rec.start_tool_clearance_m == expected
     paper = run_episodes(lambda obs: np.zeros(6), FixedEpisode(default_scenario("paper"), 0), 1, config, seed=0)[0]
     assert paper.start_tool_clearance_m == float("inf")
 

@@ -3,6 +3,7 @@ import json
 import numpy as np
 import pytest
 
+from hotstick.core.observation import N_ARM
 from hotstick.learn.checkpoint import load_checkpoint
 from hotstick.learn.config import ConfigError, TrainConfig, from_jsonable, to_jsonable, validate
 from hotstick.learn.near_hazard import NearHazardStarts, hazard_gap_m
@@ -22,9 +23,12 @@ def test_every_redrawn_start_is_a_free_ready_start_in_the_band_and_keeps_its_tar
         assert scene_a.to_dict() == scene_b.to_dict()
         np.testing.assert_array_equal(ep_a.target_xyz, ep_b.target_xyz)
         sampler = EpisodeSampler(scene_b, "liveline")
-        gaps_before.append(hazard_gap_m(sampler, ep_a.q0_rad))
+        target = sampler.scene.conductor_index(ep_b.target_conductor)
+        gaps_before.append(hazard_gap_m(sampler, ep_a.q0_rad, target))
         if moved.redrawn == len(gaps_after) + 1:  # this one was redrawn
-            gap = hazard_gap_m(sampler, ep_b.q0_rad)
+            gap = hazard_gap_m(sampler, ep_b.q0_rad, target)
+            _, clear = sampler.obs.build(ep_b.q0_rad, np.zeros(6), np.zeros(3), target)
+            assert gap <= clear.obstacle_distance_m[N_ARM]  # the tool counts
             assert BAND[0] <= gap <= BAND[1]
             assert sampler.config_ok(ep_b.q0_rad, -1, at_goal=False)
             gaps_after.append(gap)
@@ -43,17 +47,17 @@ def test_with_no_chance_the_episodes_are_the_inner_sources():
 
 
 def test_a_restored_source_gives_the_same_episodes():
-    src = NearHazardStarts(FamilyEpisodes("liveline"), "liveline", 0.5, BAND)
+    src = NearHazardStarts(FamilyEpisodes("liveline"), "liveline", 1.0, BAND)
     rng = np.random.RandomState(5)
     for _ in range(4):
         src.next(rng)
-    restored = NearHazardStarts(FamilyEpisodes("liveline"), "liveline", 0.5, BAND)
+    restored = NearHazardStarts(FamilyEpisodes("liveline"), "liveline", 1.0, BAND)
     restored.load_state(json.loads(json.dumps(src.state())))
     rng_a, rng_b = np.random.RandomState(6), np.random.RandomState(6)
     for _ in range(4):
         (_, a), (_, b) = src.next(rng_a), restored.next(rng_b)
         np.testing.assert_array_equal(a.q0_rad, b.q0_rad)
-    assert restored.redrawn == src.redrawn
+    assert restored.redrawn == src.redrawn > 4  # redrawn after the restore too
 
 
 def test_near_hazard_options_are_checked_and_recorded():
@@ -61,6 +65,8 @@ def test_near_hazard_options_are_checked_and_recorded():
         validate(TrainConfig(near_hazard_starts=1.5))
     with pytest.raises(ConfigError, match="near_hazard_band_m"):
         validate(TrainConfig(near_hazard_band_m=(0.2, 0.1)))
+    with pytest.raises(ConfigError, match="near_hazard_band_m"):
+        validate(TrainConfig(near_hazard_band_m=(0.1,)))
     with pytest.raises(ConfigError, match="--start stowed"):
         validate(TrainConfig(near_hazard_starts=0.5, start="stowed"))
     with pytest.raises(ValueError, match="chance of a near-hazard start"):
