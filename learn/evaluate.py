@@ -157,7 +157,7 @@ def summarize(recs: list[EpisodeRecord]) -> dict:
         "min_obstacle_distance_m": float(min(r.min_obstacle_m for r in recs)) if recs else 0.0,
         "collisions": _collisions(recs),
         "by_start_clearance": _by_start_clearance(recs),
-        "by_start_tool_clearance": _by_start_clearance(recs, tool=True),
+        "by_start_tool_clearance": _by_start_clearance(recs, "start_tool_clearance_m"),
         "worst_scenes": _worst_scenes(recs),
         # One letter an episode, in order (s success, c collision, v clearance, i incomplete): with the
         # same --seed two reports meet the same episodes, so they compare episode by episode.
@@ -218,16 +218,16 @@ def _worst_scenes(recs: list[EpisodeRecord]) -> dict:
     return {"scenes": len(by_scene), "worst": failed[:WORST_SCENES]}
 
 
-def _by_start_clearance(recs: list[EpisodeRecord], tool: bool = False) -> dict:
-    """Rates by how near the start pose is to a hazard, keyed "lo-hi" in metres (the last "lo+"): the
-    arm's nearest hazard, or with `tool` the tool's nearest obstacle (empty when no episode has a tool)."""
-    if tool and not any(np.isfinite(r.start_tool_clearance_m) for r in recs):
+def _by_start_clearance(recs: list[EpisodeRecord], field: str = "start_clearance_m") -> dict:
+    """Rates by how near the start pose is to a hazard, keyed "lo-hi" in metres (the last "lo+"), by
+    the record's `field`: the arm's nearest hazard or the tool's (empty when no episode has one)."""
+    gaps = [getattr(r, field) for r in recs]
+    if recs and not any(np.isfinite(gaps)):
         return {}
     edges = START_CLEARANCE_BINS_M
     names = [f"{lo:g}-{hi:g}" for lo, hi in itertools.pairwise(edges)] + [f"{edges[-1]:g}+"]
     binned: list[list[EpisodeRecord]] = [[] for _ in names]
-    for r in recs:  # by the upper edges: anything below the second edge lands in the first bin
-        gap = r.start_tool_clearance_m if tool else r.start_clearance_m
+    for r, gap in zip(recs, gaps):  # by the upper edges: anything below the second edge lands in the first bin
         binned[bisect.bisect_right(edges[1:], gap)].append(r)
     return {name: _rates(b) for name, b in zip(names, binned)}
 

@@ -21,9 +21,6 @@ from hotstick.sim.episodes import EpisodeSource
 from hotstick.sim.families import EpisodeSampler
 from hotstick.sim.task import nearest_hazard_m
 
-TOOL_CAPSULE = N_ARM
-"""The insulated tool's entry in `Clearances.obstacle_distance_m`, after the arm's links."""
-
 
 def hazard_gap_m(sampler: EpisodeSampler, q: np.ndarray, target_conductor: int) -> float:
     """The room at q: the nearest hazard of an arm link as evaluation bins starts
@@ -31,7 +28,7 @@ def hazard_gap_m(sampler: EpisodeSampler, q: np.ndarray, target_conductor: int) 
     past the upper arm), or the tool's distance to an obstacle, the ground or a conductor other than
     `target_conductor` (an index of the sampler's scene, -1 for none), whichever is nearer."""
     _, clear = sampler.obs.build(q, np.zeros(N_JOINTS), np.zeros(3), target_conductor)
-    return min(nearest_hazard_m(clear), float(clear.obstacle_distance_m[TOOL_CAPSULE]))
+    return min(nearest_hazard_m(clear), float(clear.obstacle_distance_m[N_ARM]))  # the tool follows the arm
 
 
 class NearHazardStarts:
