@@ -34,6 +34,16 @@ EVAL_COLUMNS = (
 )
 
 
+def remove_stale_temporaries(out: Path) -> list[Path]:
+    """Remove what a killed run's atomic writes left in `out` (`core.io.atomic_writer` writes into
+    `.NAME.XXXX.tmp` beside NAME and renames it over NAME when whole; a kill in between leaves the
+    temporary). Only for a run folder nothing else is writing to: a resumed run owns it."""
+    stale = sorted(Path(out).rglob(".*.tmp"))  # the snapshots' folder too
+    for path in stale:
+        path.unlink(missing_ok=True)
+    return stale
+
+
 def code_version() -> str:
     """The repository's commit (short), `-dirty` with uncommitted changes; "unknown" outside git."""
     try:

@@ -45,7 +45,7 @@ from hotstick.learn.hindsight import EpisodeTrace, relabel
 from hotstick.learn.nstep import NStepWindow
 from hotstick.learn.replay import UniformReplay, make_replay
 from hotstick.learn.revisit import FailureRevisits
-from hotstick.learn.run_files import RunLogs, write_run_config
+from hotstick.learn.run_files import RunLogs, remove_stale_temporaries, write_run_config
 from hotstick.learn.selection import candidates, select_policy, snapshot_path
 from hotstick.learn.tasks import episode_source_for, evaluation_task_for, task_config_for, training_source_for
 from hotstick.sim.scripted import ScriptedReach
@@ -181,6 +181,7 @@ def _start(cfg: TrainConfig, resume: bool, extend_to: int | None) -> tuple[Train
     out = Path(cfg.out)
     ckpt, counters, extended_from = None, Counters(), None
     if resume:
+        remove_stale_temporaries(out)  # a kill during a write leaves one; the renamed files are whole
         ckpt = load_checkpoint(out / "checkpoint.pt")
         cfg = from_jsonable(ckpt["config"])
         counters = Counters.from_dict(ckpt["counters"])

@@ -168,11 +168,14 @@ def test_a_killed_run_resumes_from_its_checkpoint(tmp_path):
     ck = load_checkpoint(out / "checkpoint.pt")  # whatever was last written is whole
     done_before = ck["counters"]["global_step"]
     assert 400 <= done_before < 4000 and ck["counters"]["checkpoint_step"] == done_before  # between episodes
-    assert not list(out.glob(".checkpoint.pt.*"))  # no temporary left that could be mistaken for one
+    # A kill that lands during a write leaves its temporary (nothing can clean up after SIGKILL); the
+    # resume removes any, as it does this one standing in for a write cut short.
+    (out / ".checkpoint.pt.cut0short.tmp").write_bytes(b"half a checkpoint")
     recorded = recorded_config(out)  # what `--resume` labels its progress bar with
     assert (recorded.seed, recorded.total_steps, recorded.out) == (5, 4000, out)
     started_at = json.loads((out / "config.json").read_text())["code_version"]
     train(TrainConfig(out=out), resume=True)
+    assert not list(out.rglob(".*.tmp"))  # no temporary left that could be mistaken for a checkpoint
     ck = load_checkpoint(out / "checkpoint.pt")
     assert ck["counters"]["global_step"] == 4000
     meta = json.loads((out / "config.json").read_text())  # the start's code version kept, the resume's added
