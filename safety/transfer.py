@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from enum import Enum
 
 import numpy as np
+from scipy.optimize import linprog
 
 from hotstick.core.robot import (
     DQ_MAX_RAD_S,
@@ -56,6 +57,12 @@ NEAR_LINE_STD_RAD = np.array([0.8, 0.6, 0.6, 0.25, 0.25, 0.25])
 """Spread of the RRT samples drawn about the straight segment from start to handoff."""
 ESCAPE_STEPS = 40
 """Gradient steps at most out of a tight start (`JointSpacePlanner._escape`)."""
+CLIMB_STEPS = 30
+"""Linear programs at most in climbing to a handoff pose (`JointSpacePlanner._climb_slack`)."""
+CLIMB_TRUST_RAD = 0.1
+"""How far a joint may move in one of those steps, at first; halved on a step that gains nothing."""
+CLIMB_MIN_TRUST_RAD = 1e-3
+"""The climb stops when its trust radius falls below this."""
 START_TOLERANCE_M = 1e-4
 """How much a row the start holds tighter than wanted may lose along the path (numerical slack)."""
 
@@ -256,19 +263,61 @@ class JointSpacePlanner:
     def handoff_pose(self, q_start_rad: np.ndarray, rng: np.random.Generator) -> np.ndarray | None:
         """The pose of the ready envelope (its copy nearest the start, `ready_copy_near`) farthest
         inside the filter's requirements: its centre when that keeps the extra on every row, else the
-        best of `handoff_tries` drawn inside it (None when none meets the requirements at all)."""
+        best of `handoff_tries` drawn inside it. When no draw meets the requirements (a post beside
+        the envelope leaves a narrow clear corner the draws miss), the envelope's slack is climbed
+        (`_climb_slack`) from the start's nearest pose of the envelope and from the best draw. None
+        when no pose found meets the requirements at all."""
         centre = ready_copy_near(q_start_rad)
         if self._slack(centre) >= self._extra_m:
             return centre
         best, best_slack = None, 0.0
+        top, top_slack = centre, self._slack(centre)
         for _ in range(self.cfg.handoff_tries):
             q = centre + rng.uniform(-1.0, 1.0, N_JOINTS) * READY_SPREAD_RAD
             slack = self._slack(q)
+            if slack > top_slack:
+                top, top_slack = q, slack
             if slack > best_slack:
                 best, best_slack = q, slack
                 if slack >= self._extra_m:
                     break
+        if best is not None:
+            return best
+        lo, hi = centre - READY_SPREAD_RAD, centre + READY_SPREAD_RAD
+        for seed in (np.clip(np.asarray(q_start_rad, float), lo, hi), top):
+            q = self._climb_slack(seed, lo, hi)
+            slack = self._slack(q)
+            if slack > best_slack:
+                best, best_slack = q, slack
         return best
+
+    def _climb_slack(self, q_rad: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """A pose in the box [lo, hi] with more slack (`_slack`) than `q_rad`, or `q_rad`: sequential
+        linear programs, each raising the smallest slack of the rows linearized about the pose, a
+        joint moving at most a trust radius; a step is kept only when the true slack rises, else the
+        radius halves. Deterministic (no draws), so a plan stays a function of its start and scene."""
+        q = np.clip(np.asarray(q_rad, float), lo, hi)
+        slack, trust = self._slack(q), CLIMB_TRUST_RAD
+        objective = np.r_[np.zeros(N_JOINTS), -1.0]  # maximize t, the smallest linearized slack
+        for _ in range(CLIMB_STEPS):
+            d, jac = self.rows.evaluate(q)
+            rows = self.rows.active & (np.abs(jac).max(axis=1) > 1e-9)
+            # d + J dq - d_min >= t  <=>  -J dq + t <= d - d_min
+            a_ub = np.hstack([-jac[rows], np.ones((int(rows.sum()), 1))])
+            b_ub = d[rows] - self._d_min[rows]
+            bounds = [(max(lo[j] - q[j], -trust), min(hi[j] - q[j], trust)) for j in range(N_JOINTS)]
+            step = linprog(objective, A_ub=a_ub, b_ub=b_ub, bounds=[*bounds, (None, None)], method="highs")
+            if step.status != 0:
+                break
+            nxt = np.clip(q + step.x[:N_JOINTS], lo, hi)
+            nxt_slack = self._slack(nxt)
+            if nxt_slack > slack + 1e-6:
+                q, slack = nxt, nxt_slack
+            else:
+                trust *= 0.5
+                if trust < CLIMB_MIN_TRUST_RAD:
+                    break
+        return q
 
     def plan(self, q_start_rad: np.ndarray) -> TransferPlan:
         """A path from `q_start_rad` to a handoff pose of the ready envelope (see the module docstring)."""

@@ -7,6 +7,7 @@ import pytest
 
 from hotstick.core.kinematics import Kinematics
 from hotstick.core.robot import DQ_MAX_RAD_S, RobotDescription
+from hotstick.core.scenario import parse_scenario
 from hotstick.core.scene import SceneGeometry
 from hotstick.safety.filter import SafetyConfig, filter_rows
 from hotstick.safety.transfer import (
@@ -204,3 +205,55 @@ def test_a_transfer_keeps_the_tool_off_its_target_line(case):
         for f in np.linspace(0, 1, 80):
             d = rows.evaluate(a + f * (b - a))[0][rows.target_row]
             assert d >= rows.tool_off_conductor_m
+
+
+def _two_posts_planner() -> tuple[JointSpacePlanner, np.ndarray]:
+    """Two posts beside the ready envelope (a scene of the independent generator, seed 30000, its
+    scene 8): only a narrow corner of the envelope keeps the filter's requirements, and a start just
+    outside the envelope on the shoulder."""
+    scenario = parse_scenario(
+        {
+            "schema": "hotstick.scenario/1",
+            "name": "two-posts",
+            "voltage_kv": 0.0,
+            "clearance_m": None,
+            "position_uncertainty_m": 0.0,
+            "tool": None,
+            "conductors": [],
+            "obstacles": [
+                {
+                    "name": "post_0",
+                    "shape": "cylinder",
+                    "p0": [0.6603, 0.0201, 0.0],
+                    "p1": [0.6603, 0.0201, 1.1672],
+                    "radius_m": 0.0504,
+                },
+                {
+                    "name": "post_1",
+                    "shape": "cylinder",
+                    "p0": [0.5318, 0.2515, 0.0],
+                    "p1": [0.5318, 0.2515, 1.3347],
+                    "radius_m": 0.0799,
+                },
+            ],
+            "episodes": [
+                {"target_xyz": [0.604, -0.673, 0.707], "q0_rad": [2.9469, -1.8406, 1.5138, -1.5719, 1.5678, -0.0320]}
+            ],
+        }
+    )
+    kin = Kinematics(RobotDescription(tool=None))
+    rows = filter_rows(kin, SceneGeometry.from_scenario(scenario), 0.0, -1, SafetyConfig())
+    return JointSpacePlanner(rows), np.array(scenario.episodes[0].q0_rad)
+
+
+def test_a_handoff_in_a_narrow_clear_corner_of_the_envelope_is_found_by_climbing():
+    planner, q0 = _two_posts_planner()
+    assert not in_ready_envelope(q0) and start_problem(planner.rows, q0) is None
+    centre = ready_copy_near(q0)
+    draws = np.random.default_rng(0).uniform(-1.0, 1.0, (300, 6)) * READY_SPREAD_RAD
+    assert max(planner._slack(centre + u) for u in draws) <= 0.0  # no draw of the envelope is clear
+    plan = planner.plan(q0)
+    assert plan.status == PlanStatus.OK
+    handoff = plan.waypoints_rad[-1]
+    assert in_ready_envelope(handoff) and planner._slack(handoff) > 0.0
+    np.testing.assert_array_equal(planner.plan(q0).waypoints_rad, plan.waypoints_rad)  # deterministic
