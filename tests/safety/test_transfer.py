@@ -250,8 +250,9 @@ def test_a_handoff_in_a_narrow_clear_corner_of_the_envelope_is_found_by_climbing
     planner, q0 = _two_posts_planner()
     assert not in_ready_envelope(q0) and start_problem(planner.rows, q0) is None
     centre = ready_copy_near(q0)
-    draws = np.random.default_rng(0).uniform(-1.0, 1.0, (300, 6)) * READY_SPREAD_RAD
-    assert max(planner._slack(centre + u) for u in draws) <= 0.0  # no draw of the envelope is clear
+    cfg = planner.cfg  # the planner's own draws of the envelope, as `handoff_pose` makes them
+    draws = np.random.default_rng(cfg.seed).uniform(-1.0, 1.0, (cfg.handoff_tries, 6)) * READY_SPREAD_RAD
+    assert max(planner._slack(centre + u) for u in [np.zeros(6), *draws]) <= 0.0  # none is clear
     plan = planner.plan(q0)
     assert plan.status == PlanStatus.OK
     handoff = plan.waypoints_rad[-1]
