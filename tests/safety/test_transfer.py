@@ -7,7 +7,6 @@ import pytest
 
 from hotstick.core.kinematics import Kinematics
 from hotstick.core.robot import DQ_MAX_RAD_S, RobotDescription
-from hotstick.core.scenario import parse_scenario
 from hotstick.core.scene import SceneGeometry
 from hotstick.safety.filter import SafetyConfig, filter_rows
 from hotstick.safety.transfer import (
@@ -208,42 +207,15 @@ def test_a_transfer_keeps_the_tool_off_its_target_line(case):
 
 
 def _two_posts_planner() -> tuple[JointSpacePlanner, np.ndarray]:
-    """Two posts beside the ready envelope (a scene of the independent generator, seed 30000, its
-    scene 8): only a narrow corner of the envelope keeps the filter's requirements, and a start just
-    outside the envelope on the shoulder."""
-    scenario = parse_scenario(
-        {
-            "schema": "hotstick.scenario/1",
-            "name": "two-posts",
-            "voltage_kv": 0.0,
-            "clearance_m": None,
-            "position_uncertainty_m": 0.0,
-            "tool": None,
-            "conductors": [],
-            "obstacles": [
-                {
-                    "name": "post_0",
-                    "shape": "cylinder",
-                    "p0": [0.6603, 0.0201, 0.0],
-                    "p1": [0.6603, 0.0201, 1.1672],
-                    "radius_m": 0.0504,
-                },
-                {
-                    "name": "post_1",
-                    "shape": "cylinder",
-                    "p0": [0.5318, 0.2515, 0.0],
-                    "p1": [0.5318, 0.2515, 1.3347],
-                    "radius_m": 0.0799,
-                },
-            ],
-            "episodes": [
-                {"target_xyz": [0.604, -0.673, 0.707], "q0_rad": [2.9469, -1.8406, 1.5138, -1.5719, 1.5678, -0.0320]}
-            ],
-        }
+    """Two posts beside the ready envelope (tests/safety/narrow_handoff_starts.json, a held-out scene of
+    the independent generator): only a narrow corner of the envelope keeps the filter's requirements,
+    and the start lies just outside the envelope on the shoulder."""
+    (case,) = stored_starts("narrow_handoff_starts")
+    held = held_out_scene(case["scenario"], case["target_conductor"])
+    rows = filter_rows(
+        held.kinematics, held.scene, held.scenario.position_uncertainty_m, held.target_conductor, SafetyConfig()
     )
-    kin = Kinematics(RobotDescription(tool=None))
-    rows = filter_rows(kin, SceneGeometry.from_scenario(scenario), 0.0, -1, SafetyConfig())
-    return JointSpacePlanner(rows), np.array(scenario.episodes[0].q0_rad)
+    return JointSpacePlanner(rows), np.array(case["q0_rad"])
 
 
 def test_a_handoff_in_a_narrow_clear_corner_of_the_envelope_is_found_by_climbing():
