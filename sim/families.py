@@ -23,7 +23,16 @@ from hotstick.core.geometry import segment_pair_distances
 from hotstick.core.ik import solve_point_ik
 from hotstick.core.kinematics import Kinematics
 from hotstick.core.observation import N_ARM, ObservationBuilder
-from hotstick.core.robot import HOME_Q_RAD, N_JOINTS, SELF_PAIRS, RobotDescription, ToolSpec, wound_past_a_fold
+from hotstick.core.robot import (
+    DH_A_M,
+    DH_D_M,
+    HOME_Q_RAD,
+    N_JOINTS,
+    SELF_PAIRS,
+    RobotDescription,
+    ToolSpec,
+    wound_past_a_fold,
+)
 from hotstick.core.scenario import SCHEMA_ID, Conductor, Episode, Obstacle, Scenario, region_of
 from hotstick.core.scene import SceneGeometry
 
@@ -32,6 +41,9 @@ SAFETY_MARGIN_M = 0.05
 CONTACT_MARGIN_M = 0.02
 """Smallest gap a witness or start configuration keeps to obstacles and the ground."""
 SHOULDER_XYZ_M = np.array([0.0, 0.0, 0.1273])
+FLANGE_REACH_BOUND_M = float(np.abs(DH_A_M).sum() + DH_D_M[1:].sum())
+"""No configuration puts the flange farther from the shoulder (the links' lengths end to end): a
+flange point beyond it needs no inverse kinematics to be refused."""
 
 
 @dataclass(frozen=True)
@@ -48,7 +60,13 @@ class LiveLineEnvelope:
     line_yaw_deg: tuple[float, float] = (-30.0, 30.0)
     nearest_phase_m: tuple[float, float] = (0.4, 0.9)
     crossarm_drop_m: tuple[float, float] = (0.1, 0.3)
+    crossarm_overhang_m: tuple[float, float] = (0.1, 0.5)
+    """How far the cross-arm reaches past the outer phases, drawn for each end: where the pole under
+    its middle stands against the phases varies with it."""
+    crossarm_width_m: tuple[float, float] = (0.07, 0.15)
+    crossarm_height_m: tuple[float, float] = (0.07, 0.15)
     insulator_radius_m: tuple[float, float] = (0.04, 0.08)
+    """Drawn for each insulator."""
     pole_radius_m: tuple[float, float] = (0.10, 0.15)
     pole_along_line_m: tuple[float, float] = (-0.6, 0.6)
     tool_extra_length_m: float = 0.15
@@ -138,7 +156,10 @@ def liveline_scene(
     near = _u(rng, env.nearest_phase_m)
     s_pole = _u(rng, env.pole_along_line_m)
     drop = _u(rng, env.crossarm_drop_m)
-    r_ins = _u(rng, env.insulator_radius_m)
+    inner, outer = _u(rng, env.crossarm_overhang_m), _u(rng, env.crossarm_overhang_m)
+    arm_half = np.array(
+        [spacing + (inner + outer) / 2, _u(rng, env.crossarm_width_m) / 2, _u(rng, env.crossarm_height_m) / 2]
+    )
 
     conductors, obstacles = [], []
     half = env.line_half_length_m
@@ -151,19 +172,19 @@ def liveline_scene(
             Obstacle(
                 f"insulator_{phase}",
                 "cylinder",
-                p0=np.array([foot[0], foot[1], height - drop + 0.05]),
+                p0=np.array([foot[0], foot[1], height - drop + arm_half[2]]),
                 p1=np.array([foot[0], foot[1], z - r_c]),
-                radius_m=r_ins,
+                radius_m=_u(rng, env.insulator_radius_m),
             )
         )
-    arm_mid = (near + spacing) * across + s_pole * along
+    arm_mid = (near - inner + arm_half[0]) * across + s_pole * along
     arm_z = height - drop
     obstacles.append(
         Obstacle(
             "crossarm",
             "box",
             center=np.array([arm_mid[0], arm_mid[1], arm_z]),
-            half_extents_m=np.array([spacing + 0.25, 0.045, 0.05]),
+            half_extents_m=arm_half,
             yaw_rad=float(yaw),
         )
     )
@@ -172,7 +193,7 @@ def liveline_scene(
             "pole",
             "cylinder",
             p0=np.array([arm_mid[0], arm_mid[1], 0.0]),
-            p1=np.array([arm_mid[0], arm_mid[1], arm_z - 0.05]),
+            p1=np.array([arm_mid[0], arm_mid[1], arm_z - arm_half[2]]),
             radius_m=_u(rng, env.pole_radius_m),
         )
     )
@@ -301,13 +322,16 @@ class EpisodeSampler:
     def _witness(self, target: np.ndarray, approach: np.ndarray | None, tc: int, rng: np.random.Generator):
         az = np.arctan2(target[1], target[0])
         tip_idx = self.kin.n_points - 1
+        if approach is not None:
+            flange = target - self.scenario.tool.length_m * approach
+            if np.linalg.norm(flange - SHOULDER_XYZ_M) > FLANGE_REACH_BOUND_M:
+                return None
         for _ in range(6):
             seed = HOME_Q_RAD + rng.uniform(-1, 1, N_JOINTS) * np.array([0.2, 0.6, 0.6, 1.0, 0.5, 0.5])
             seed[0] = az + np.pi + rng.uniform(-0.2, 0.2)
             if approach is None:
                 res = solve_point_ik(self.kin, [tip_idx], target[None], seed)
             else:
-                flange = target - self.scenario.tool.length_m * approach
                 res = solve_point_ik(self.kin, [tip_idx - 2, tip_idx], np.stack([flange, target]), seed)
             if res.converged and self.config_ok(res.q_rad, tc, at_goal=True):
                 return res.q_rad
@@ -336,7 +360,8 @@ class EpisodeSampler:
 
     def _liveline_target(self, rng: np.random.Generator):
         env = LIVELINE
-        c = self.scenario.conductors[0 if rng.random() < 0.8 else 1]
+        # Any phase, as DESIGN.md's envelope has it; the witness drops the ones the arm cannot reach.
+        c = self.scenario.conductors[int(rng.integers(len(self.scenario.conductors)))]
         direction = (c.p1 - c.p0) / np.linalg.norm(c.p1 - c.p0)
         mid = (c.p0 + c.p1) / 2
         s = _u(rng, env.target_along_line_m)
