@@ -8,6 +8,7 @@ from hotstick.sim.families import LIVELINE, PAPER, EpisodeSampler, family_scene,
 
 def test_liveline_scenes_stay_in_the_envelope():
     rng = np.random.default_rng(0)
+    overhangs, insulator_radii = [], []
     for _ in range(30):
         sc = family_scene("liveline", rng)
         assert sc.voltage_kv in LIVELINE.voltages_kv
@@ -28,8 +29,59 @@ def test_liveline_scenes_stay_in_the_envelope():
         near = np.abs(np.cross(direction[:2] / np.linalg.norm(direction[:2]), -sc.conductors[0].p0[:2]))
         assert 0.4 - 1e-9 <= near <= 0.9 + 1e-9
         assert sc.clearance_m + 0.15 - 1e-9 <= sc.tool.length_m <= 1.2
-        names = {o.name for o in sc.obstacles}
-        assert {"crossarm", "pole", "insulator_A", "insulator_B", "insulator_C"} <= names
+        obstacles = {o.name: o for o in sc.obstacles}
+        assert {"crossarm", "pole", "insulator_A", "insulator_B", "insulator_C"} <= set(obstacles)
+        arm, pole = obstacles["crossarm"], obstacles["pole"]
+        # The cross-arm spans the phases with an overhang of its own at each end, its section drawn.
+        across = np.array([np.cos(np.radians(yaw)), np.sin(np.radians(yaw))])
+        ends = np.dot(arm.center[:2], across) + np.array([-1.0, 1.0]) * arm.half_extents_m[0]
+        phases = mids[:, :2] @ across
+        overhang = np.array([phases[0] - ends[0], ends[1] - phases[2]])
+        assert np.all((overhang >= 0.1 - 1e-9) & (overhang <= 0.5 + 1e-9)), overhang
+        assert 0.07 - 1e-9 <= 2 * arm.half_extents_m[1] <= 0.15 + 1e-9
+        assert 0.07 - 1e-9 <= 2 * arm.half_extents_m[2] <= 0.15 + 1e-9
+        drop = outer[0] - arm.center[2]
+        assert 0.1 - 1e-9 <= drop <= 0.3 + 1e-9
+        # The pole stands under the cross-arm's middle, up to its underside; insulators sit on its top.
+        np.testing.assert_allclose(pole.p0[:2], arm.center[:2])
+        np.testing.assert_allclose(pole.p1[2], arm.center[2] - arm.half_extents_m[2])
+        for phase in "ABC":
+            ins = obstacles[f"insulator_{phase}"]
+            assert 0.04 <= ins.radius_m <= 0.08
+            np.testing.assert_allclose(ins.p0[2], arm.center[2] + arm.half_extents_m[2])
+        overhangs.append(overhang)
+        insulator_radii.append([obstacles[f"insulator_{p}"].radius_m for p in "ABC"])
+    # Drawn, not fixed: each end's overhang on its own, each insulator its own radius.
+    overhangs, insulator_radii = np.array(overhangs), np.array(insulator_radii)
+    assert np.ptp(overhangs[:, 0]) > 0.2 and np.ptp(overhangs[:, 1]) > 0.2
+    assert not np.allclose(overhangs[:, 0], overhangs[:, 1])
+    assert np.all(np.ptp(insulator_radii, axis=1) > 0)
+
+
+def test_liveline_targets_are_drawn_on_every_phase_the_arm_reaches():
+    from collections import Counter
+
+    phases = Counter()
+    for seed in range(12):
+        sampler = EpisodeSampler(family_scene("liveline", np.random.default_rng(seed)), "liveline")
+        rng = np.random.default_rng(100 + seed)
+        for _ in range(8):
+            episode, _ = sampler.sample_episode(rng)
+            phases[episode.target_conductor] += 1
+    # Phase A is nearest and the most often reachable, but B is drawn as often as the arm reaches it.
+    assert phases["A"] > phases["B"] >= 12, phases  # A four times in five, B otherwise, gives about 3
+
+
+def test_no_configuration_puts_the_flange_past_the_reach_bound():
+    from hotstick.core.kinematics import Kinematics
+    from hotstick.core.robot import RobotDescription
+    from hotstick.sim.families import FLANGE_REACH_BOUND_M, SHOULDER_XYZ_M
+
+    kin = Kinematics(RobotDescription())  # no tool: the tip is the flange
+    rng = np.random.default_rng(4)
+    reach = [np.linalg.norm(kin.tip(q) - SHOULDER_XYZ_M) for q in rng.uniform(-np.pi, np.pi, (2000, 6))]
+    assert max(reach) <= FLANGE_REACH_BOUND_M
+    assert max(reach) > 0.8 * FLANGE_REACH_BOUND_M  # a bound, not the reach itself, but near it
 
 
 def test_paper_scenes_stay_in_the_envelope():
