@@ -63,6 +63,11 @@ CLIMB_TRUST_RAD = 0.1
 """How far a joint may move in one of those steps, at first; halved on a step that gains nothing."""
 CLIMB_MIN_TRUST_RAD = 1e-3
 """The climb stops when its trust radius falls below this."""
+CLIMB_MIN_GAIN_M = 1e-6
+"""A climbing step is kept when it raises the smallest slack by more than this."""
+MOVING_JACOBIAN = 1e-9
+"""A row whose Jacobian is below this in every joint does not move with the arm (the shoulder's height
+over the ground): nothing the planner does changes it."""
 START_TOLERANCE_M = 1e-4
 """How much a row the start holds tighter than wanted may lose along the path (numerical slack)."""
 
@@ -231,7 +236,7 @@ class JointSpacePlanner:
         """Each row's distance at q; +inf for a row no motion changes (the shoulder capsule's height
         over the ground turns with the base about the vertical axis and stays where it is)."""
         d, jac = self.rows.evaluate(q_rad)
-        return np.where(np.abs(jac).max(axis=1) > 1e-9, d, np.inf)
+        return np.where(np.abs(jac).max(axis=1) > MOVING_JACOBIAN, d, np.inf)
 
     def _needs_between(self, q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
         """What each row must keep along a path from `q0` to `q1`: its requirement plus the extra, or,
@@ -265,8 +270,9 @@ class JointSpacePlanner:
         inside the filter's requirements: its centre when that keeps the extra on every row, else the
         best of `handoff_tries` drawn inside it. When no draw meets the requirements (a post beside
         the envelope leaves a narrow clear corner the draws miss), the envelope's slack is climbed
-        (`_climb_slack`) from the start's nearest pose of the envelope and from the best draw. None
-        when no pose found meets the requirements at all."""
+        (`_climb_slack`) from the start's nearest pose of the envelope and from the clearest of the
+        centre and the draws; a climbed pose is kept only with more slack than `START_TOLERANCE_M`,
+        which a path to it may lose. None when no pose found meets the requirements at all."""
         centre = ready_copy_near(q_start_rad)
         if self._slack(centre) >= self._extra_m:
             return centre
@@ -287,7 +293,7 @@ class JointSpacePlanner:
         for seed in (np.clip(np.asarray(q_start_rad, float), lo, hi), top):
             q = self._climb_slack(seed, lo, hi)
             slack = self._slack(q)
-            if slack > best_slack:
+            if slack > max(best_slack, START_TOLERANCE_M):
                 best, best_slack = q, slack
         return best
 
@@ -301,17 +307,19 @@ class JointSpacePlanner:
         objective = np.r_[np.zeros(N_JOINTS), -1.0]  # maximize t, the smallest linearized slack
         for _ in range(CLIMB_STEPS):
             d, jac = self.rows.evaluate(q)
-            rows = self.rows.active & (np.abs(jac).max(axis=1) > 1e-9)
+            rows = self.rows.active & (np.abs(jac).max(axis=1) > MOVING_JACOBIAN)
             # d + J dq - d_min >= t  <=>  -J dq + t <= d - d_min
             a_ub = np.hstack([-jac[rows], np.ones((int(rows.sum()), 1))])
             b_ub = d[rows] - self._d_min[rows]
             bounds = [(max(lo[j] - q[j], -trust), min(hi[j] - q[j], trust)) for j in range(N_JOINTS)]
-            step = linprog(objective, A_ub=a_ub, b_ub=b_ub, bounds=[*bounds, (None, None)], method="highs")
+            step = linprog(
+                objective, A_ub=a_ub, b_ub=b_ub, bounds=[*bounds, (None, None)], method="highs-ds"
+            )  # the dual simplex: one vertex, whatever scipy defaults to
             if step.status != 0:
                 break
             nxt = np.clip(q + step.x[:N_JOINTS], lo, hi)
             nxt_slack = self._slack(nxt)
-            if nxt_slack > slack + 1e-6:
+            if nxt_slack > slack + CLIMB_MIN_GAIN_M:
                 q, slack = nxt, nxt_slack
             else:
                 trust *= 0.5
@@ -364,7 +372,7 @@ class JointSpacePlanner:
         q = q0.copy()
         for _ in range(ESCAPE_STEPS):
             d, jac = self.rows.evaluate(q)
-            moving = np.abs(jac).max(axis=1) > 1e-9
+            moving = np.abs(jac).max(axis=1) > MOVING_JACOBIAN
             deficit = np.where(self.rows.active & moving, self._wanted - d, 0.0)
             if not np.any(deficit > 0):
                 break
