@@ -3,8 +3,8 @@
 The families' generator (`sim.families`) is what the policies were trained on; evaluating only on its
 scenes measures how well a policy fits that generator, not the envelope it stands for. This one is
 written from DESIGN.md's text alone and shares no code with it: its own sampling of every range
-(each insulator its own radius, the cross-arm's length, overhang and section drawn, the posts' count
-uniform, the targets by their own rules), its own reachability witnesses (inverse kinematics from
+and its own choices where DESIGN.md leaves one open (listed below; the posts' count uniform, the
+targets by their own rules), its own reachability witnesses (inverse kinematics from
 seeds spread over the arm's postures, the tool's approach drawn in a cone), and its own start
 envelopes. It checks what the contract defines with the contract's own code: clearances with
 `core.observation.ObservationBuilder`, contacts of the arm with itself in MuJoCo's collision

@@ -65,7 +65,7 @@ CLIMB_MIN_TRUST_RAD = 1e-3
 """The climb stops when its trust radius falls below this."""
 CLIMB_MIN_GAIN_M = 1e-6
 """A climbing step is kept when it raises the smallest slack by more than this."""
-MOVING_JACOBIAN = 1e-9
+MOVING_JACOBIAN_M_PER_RAD = 1e-9
 """A row whose Jacobian is below this in every joint does not move with the arm (the shoulder's height
 over the ground): nothing the planner does changes it."""
 START_TOLERANCE_M = 1e-4
@@ -236,7 +236,7 @@ class JointSpacePlanner:
         """Each row's distance at q; +inf for a row no motion changes (the shoulder capsule's height
         over the ground turns with the base about the vertical axis and stays where it is)."""
         d, jac = self.rows.evaluate(q_rad)
-        return np.where(np.abs(jac).max(axis=1) > MOVING_JACOBIAN, d, np.inf)
+        return np.where(np.abs(jac).max(axis=1) > MOVING_JACOBIAN_M_PER_RAD, d, np.inf)
 
     def _needs_between(self, q0: np.ndarray, q1: np.ndarray) -> np.ndarray:
         """What each row must keep along a path from `q0` to `q1`: its requirement plus the extra, or,
@@ -271,12 +271,12 @@ class JointSpacePlanner:
         best of `handoff_tries` drawn inside it. When no draw meets the requirements (a post beside
         the envelope leaves a narrow clear corner the draws miss), the envelope's slack is climbed
         (`_climb_slack`) from the start's nearest pose of the envelope and from the clearest of the
-        centre and the draws; a climbed pose is kept only with more slack than `START_TOLERANCE_M`,
-        which a path to it may lose. None when no pose found meets the requirements at all."""
+        centre and the draws. A handoff, drawn or climbed, has more slack than `START_TOLERANCE_M`,
+        which a path to it may lose (`_needs_between`); None when no pose found has."""
         centre = ready_copy_near(q_start_rad)
         if self._slack(centre) >= self._extra_m:
             return centre
-        best, best_slack = None, 0.0
+        best, best_slack = None, START_TOLERANCE_M
         top, top_slack = centre, self._slack(centre)
         for _ in range(self.cfg.handoff_tries):
             q = centre + rng.uniform(-1.0, 1.0, N_JOINTS) * READY_SPREAD_RAD
@@ -293,7 +293,7 @@ class JointSpacePlanner:
         for seed in (np.clip(np.asarray(q_start_rad, float), lo, hi), top):
             q = self._climb_slack(seed, lo, hi)
             slack = self._slack(q)
-            if slack > max(best_slack, START_TOLERANCE_M):
+            if slack > best_slack:
                 best, best_slack = q, slack
         return best
 
@@ -307,14 +307,13 @@ class JointSpacePlanner:
         objective = np.r_[np.zeros(N_JOINTS), -1.0]  # maximize t, the smallest linearized slack
         for _ in range(CLIMB_STEPS):
             d, jac = self.rows.evaluate(q)
-            rows = self.rows.active & (np.abs(jac).max(axis=1) > MOVING_JACOBIAN)
+            rows = self.rows.active & (np.abs(jac).max(axis=1) > MOVING_JACOBIAN_M_PER_RAD)
             # d + J dq - d_min >= t  <=>  -J dq + t <= d - d_min
             a_ub = np.hstack([-jac[rows], np.ones((int(rows.sum()), 1))])
             b_ub = d[rows] - self._d_min[rows]
             bounds = [(max(lo[j] - q[j], -trust), min(hi[j] - q[j], trust)) for j in range(N_JOINTS)]
-            step = linprog(
-                objective, A_ub=a_ub, b_ub=b_ub, bounds=[*bounds, (None, None)], method="highs-ds"
-            )  # the dual simplex: one vertex, whatever scipy defaults to
+            # The dual simplex pinned: the same vertex whichever solver "highs" would pick.
+            step = linprog(objective, A_ub=a_ub, b_ub=b_ub, bounds=[*bounds, (None, None)], method="highs-ds")
             if step.status != 0:
                 break
             nxt = np.clip(q + step.x[:N_JOINTS], lo, hi)
@@ -372,7 +371,7 @@ class JointSpacePlanner:
         q = q0.copy()
         for _ in range(ESCAPE_STEPS):
             d, jac = self.rows.evaluate(q)
-            moving = np.abs(jac).max(axis=1) > MOVING_JACOBIAN
+            moving = np.abs(jac).max(axis=1) > MOVING_JACOBIAN_M_PER_RAD
             deficit = np.where(self.rows.active & moving, self._wanted - d, 0.0)
             if not np.any(deficit > 0):
                 break

@@ -40,8 +40,8 @@ SAFETY_MARGIN_M = 0.05
 """Margin kept beyond the MAD and the position uncertainty by witnesses (and the safety filter)."""
 CONTACT_MARGIN_M = 0.02
 """Smallest gap a witness or start configuration keeps to obstacles and the ground."""
-SHOULDER_XYZ_M = np.array([0.0, 0.0, 0.1273])
-FLANGE_REACH_BOUND_M = float(np.abs(DH_A_M).sum() + DH_D_M[1:].sum())
+SHOULDER_XYZ_M = np.array([0.0, 0.0, DH_D_M[0]])
+FLANGE_REACH_BOUND_M = float(np.abs(DH_A_M).sum() + np.abs(DH_D_M[1:]).sum())
 """No configuration puts the flange farther from the shoulder (the links' lengths end to end): a
 flange point beyond it needs no inverse kinematics to be refused."""
 
@@ -64,7 +64,9 @@ class LiveLineEnvelope:
     """How far the cross-arm reaches past the outer phases, drawn for each end: where the pole under
     its middle stands against the phases varies with it."""
     crossarm_width_m: tuple[float, float] = (0.07, 0.15)
+    """The cross-arm's section along the line."""
     crossarm_height_m: tuple[float, float] = (0.07, 0.15)
+    """The cross-arm's section, vertical; `crossarm_drop_m` is to its middle."""
     insulator_radius_m: tuple[float, float] = (0.04, 0.08)
     """Drawn for each insulator."""
     pole_radius_m: tuple[float, float] = (0.10, 0.15)

@@ -8,7 +8,7 @@ from hotstick.sim.families import LIVELINE, PAPER, EpisodeSampler, family_scene,
 
 def test_liveline_scenes_stay_in_the_envelope():
     rng = np.random.default_rng(0)
-    overhangs, insulator_radii = [], []
+    overhangs, insulator_radii, sections = [], [], []
     for _ in range(30):
         sc = family_scene("liveline", rng)
         assert sc.voltage_kv in LIVELINE.voltages_kv
@@ -50,12 +50,14 @@ def test_liveline_scenes_stay_in_the_envelope():
             assert 0.04 <= ins.radius_m <= 0.08
             np.testing.assert_allclose(ins.p0[2], arm.center[2] + arm.half_extents_m[2])
         overhangs.append(overhang)
+        sections.append(2 * arm.half_extents_m[1:])
         insulator_radii.append([obstacles[f"insulator_{p}"].radius_m for p in "ABC"])
     # Drawn, not fixed: each end's overhang on its own, each insulator its own radius.
     overhangs, insulator_radii = np.array(overhangs), np.array(insulator_radii)
     assert np.ptp(overhangs[:, 0]) > 0.2 and np.ptp(overhangs[:, 1]) > 0.2
     assert not np.allclose(overhangs[:, 0], overhangs[:, 1])
     assert np.all(np.ptp(insulator_radii, axis=1) > 0)
+    assert np.all(np.ptp(np.array(sections), axis=0) > 0.04)
 
 
 def test_liveline_targets_are_drawn_on_every_phase_the_arm_reaches():
@@ -66,10 +68,12 @@ def test_liveline_targets_are_drawn_on_every_phase_the_arm_reaches():
         sampler = EpisodeSampler(family_scene("liveline", np.random.default_rng(seed)), "liveline")
         rng = np.random.default_rng(100 + seed)
         for _ in range(8):
-            episode, _ = sampler.sample_episode(rng)
-            phases[episode.target_conductor] += 1
-    # Phase A is nearest and the most often reachable, but B is drawn as often as the arm reaches it.
-    assert phases["A"] > phases["B"] >= 12, phases  # A four times in five, B otherwise, gives about 3
+            got = sampler.sample_episode(rng)
+            assert got is not None
+            phases[got[0].target_conductor] += 1
+    # Phase A is nearest and the most often reachable, but B is drawn as often as the arm reaches it
+    # (a fixed one in five for B would give about 4 here). C is mostly out of reach with clearance.
+    assert phases["A"] > phases["B"] >= 12, phases
 
 
 def test_no_configuration_puts_the_flange_past_the_reach_bound():
@@ -82,6 +86,27 @@ def test_no_configuration_puts_the_flange_past_the_reach_bound():
     reach = [np.linalg.norm(kin.tip(q) - SHOULDER_XYZ_M) for q in rng.uniform(-np.pi, np.pi, (2000, 6))]
     assert max(reach) <= FLANGE_REACH_BOUND_M
     assert max(reach) > 0.8 * FLANGE_REACH_BOUND_M  # a bound, not the reach itself, but near it
+
+
+def test_a_target_past_the_reach_bound_is_refused_before_inverse_kinematics(monkeypatch):
+    import dataclasses
+
+    import hotstick.sim.families as families
+    from hotstick.core.scenario import Conductor
+
+    scene = family_scene("liveline", np.random.default_rng(0))
+    calls = []
+    real_ik = families.solve_point_ik
+    monkeypatch.setattr(families, "solve_point_ik", lambda *a, **k: calls.append(1) or real_ik(*a, **k))
+    assert EpisodeSampler(scene, "liveline").sample_episode(np.random.default_rng(1), tries=5) is not None
+    assert calls  # within reach, the witness is searched for
+    calls.clear()
+    away = np.array([3.0, 0.0, 0.0])  # every phase moved 3 m farther out: beyond the arm and the tool
+    far = dataclasses.replace(
+        scene, conductors=tuple(Conductor(c.name, c.p0 + away, c.p1 + away, c.radius_m) for c in scene.conductors)
+    )
+    assert EpisodeSampler(far, "liveline").sample_episode(np.random.default_rng(1), tries=5) is None
+    assert not calls
 
 
 def test_paper_scenes_stay_in_the_envelope():
