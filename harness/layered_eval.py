@@ -72,6 +72,7 @@ def evaluate_through_layer(
                 start=started[0],
                 stop=stop,
                 start_tool_clearance_m=tool_start_m[0],
+                target_conductor=task.episode.target_conductor,
             )
         )
         if progress:

@@ -52,6 +52,8 @@ class EpisodeRecord:
     start_tool_clearance_m: float = float("inf")
     """How near the start pose holds the insulated tool to an obstacle, the ground or a conductor not
     its target (`start_tool_clearance_m`)."""
+    target_conductor: str | None = None
+    """The conductor the tool works on (`Episode.target_conductor`), None in a scene without one."""
 
 
 def start_tool_clearance_m(task) -> float:
@@ -122,6 +124,7 @@ def run_episodes(
                 steps * env.control_timestep(),
                 start,
                 start_tool_clearance_m=tool_start_m,
+                target_conductor=task.episode.target_conductor,
             )
         )
         if progress:
@@ -158,6 +161,7 @@ def summarize(recs: list[EpisodeRecord]) -> dict:
         "collisions": _collisions(recs),
         "by_start_clearance": _by_start_clearance(recs),
         "by_start_tool_clearance": _by_start_clearance(recs, "start_tool_clearance_m"),
+        "by_target_conductor": _by_target_conductor(recs),
         "worst_scenes": _worst_scenes(recs),
         # One letter an episode, in order (s success, c collision, v clearance, i incomplete): with the
         # same --seed two reports meet the same episodes, so they compare episode by episode.
@@ -218,6 +222,13 @@ def _worst_scenes(recs: list[EpisodeRecord]) -> dict:
     return {"scenes": len(by_scene), "worst": failed[:WORST_SCENES]}
 
 
+def _by_target_conductor(recs: list[EpisodeRecord]) -> dict:
+    """Rates by the conductor the tool works on, in name order (empty when no episode has one): a
+    phase behind another is reached past it."""
+    names = sorted({r.target_conductor for r in recs if r.target_conductor is not None})
+    return {name: _rates([r for r in recs if r.target_conductor == name]) for name in names}
+
+
 def _by_start_clearance(recs: list[EpisodeRecord], field: str = "start_clearance_m") -> dict:
     """Rates by how near the start pose is to a hazard, keyed "lo-hi" in metres (the last "lo+"), by
     the record's `field`: the arm's nearest hazard or the tool's (empty when no episode has one)."""
@@ -273,6 +284,14 @@ def markdown_table(summary: dict, title: str = "") -> str:
                 if s["episodes"]
             ]
             lines.append(f"{label}: " + "; ".join(parts))
+    phases = summary.get("by_target_conductor", {})
+    if phases:
+        parts = [
+            f"{name}: {s['episodes']} episodes, {100 * s['success_rate']:.1f} % success, "
+            f"{100 * s['collision_rate']:.1f} % collision"
+            for name, s in phases.items()
+        ]
+        lines.append("by target conductor: " + "; ".join(parts))
     scenes = summary.get("worst_scenes", {})
     if scenes.get("scenes", 0) > 1 and scenes["worst"]:
         parts = [

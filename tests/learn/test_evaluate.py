@@ -40,6 +40,25 @@ def test_the_tool_pressed_on_its_line_is_reported():
     assert "tool on its target conductor before the target in 50.0 % of episodes" in markdown_table(s)
 
 
+def test_rates_are_reported_by_the_target_conductor():
+    def rec(phase, outcome):
+        return EpisodeRecord(outcome, 1, 0.0, 20, 0.1, 0.1, target_conductor=phase)
+
+    recs = [
+        rec("B", Outcome.COLLISION),
+        rec("A", Outcome.SUCCESS),
+        rec("B", Outcome.SUCCESS),
+        rec("A", Outcome.SUCCESS),
+    ]
+    phases = summarize(recs)["by_target_conductor"]
+    assert list(phases) == ["A", "B"]
+    assert phases["A"]["success_rate"] == 1.0 and phases["B"]["collision_rate"] == 0.5
+    assert "by target conductor: A: 2 episodes, 100.0 % success, 0.0 % collision; B: 2 episodes" in markdown_table(
+        summarize(recs)
+    )
+    assert summarize([EpisodeRecord(Outcome.SUCCESS, 1, 0.0, 20, np.inf, 0.1)])["by_target_conductor"] == {}
+
+
 def test_rates_are_reported_by_how_near_the_start_pose_is_to_a_hazard():
     def rec(start_m, outcome):
         return EpisodeRecord(outcome, 1, 0.0, 20, np.inf, 0.1, start_clearance_m=start_m)
