@@ -123,6 +123,9 @@ class TrainConfig:
     near_hazard_band_m: tuple[float, float] = (0.0, 0.1)
     """Distances of the nearest hazard to an arm link or the tool, low and high in metres, a redrawn
     start lies between (`learn.near_hazard.hazard_gap_m`)."""
+    far_phase_targets: float = 0.0
+    """Chance that a liveline training episode aimed at the phase nearest the base is drawn again, in
+    the same scene, until its target lies on another phase (`learn.far_phase`); 0: off."""
     eval_every_episodes: int = 250
     """Evaluate the deterministic policy every this many training episodes."""
     eval_episodes: int = 30
@@ -277,6 +280,13 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         raise ConfigError(
             f"near_hazard_starts = {cfg.near_hazard_starts}: redraws ready starts of --mode random, "
             f"not --mode {cfg.mode} --start {cfg.start}"
+        )
+    if not 0 <= cfg.far_phase_targets <= 1:
+        raise ConfigError(f"far_phase_targets = {cfg.far_phase_targets}: must be in [0, 1]")
+    if cfg.far_phase_targets > 0 and (cfg.family != "liveline" or cfg.mode != "random"):
+        raise ConfigError(
+            f"far_phase_targets = {cfg.far_phase_targets}: redraws targets of --family liveline --mode random, "
+            f"not --family {cfg.family} --mode {cfg.mode}"
         )
     if cfg.approach_slowdown_m < 0 or not 0 < cfg.approach_floor <= 1:
         raise ConfigError(

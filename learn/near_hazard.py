@@ -10,13 +10,13 @@ source. docs/results.md ("With starts near hazards") has what it did to the live
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
 
 import numpy as np
 
 from hotstick.core.observation import N_ARM
 from hotstick.core.robot import N_JOINTS
 from hotstick.core.scenario import Episode, Scenario
+from hotstick.learn.redrawn_source import RedrawnSource
 from hotstick.sim.episodes import EpisodeSource
 from hotstick.sim.families import EpisodeSampler
 from hotstick.sim.task import nearest_hazard_m
@@ -31,7 +31,7 @@ def hazard_gap_m(sampler: EpisodeSampler, q: np.ndarray, target_conductor: int) 
     return min(nearest_hazard_m(clear), float(clear.obstacle_distance_m[N_ARM]))  # the tool follows the arm
 
 
-class NearHazardStarts:
+class NearHazardStarts(RedrawnSource):
     """An `EpisodeSource` that, with probability `p`, redraws an episode of `inner` from a ready start
     whose hazard gap (`hazard_gap_m`) lies in `band_m`; it keeps the episode as it was when `tries`
     draws find none."""
@@ -44,23 +44,14 @@ class NearHazardStarts:
         lo, hi = band_m
         if not 0.0 <= lo < hi:
             raise ValueError(f"band_m = {band_m}: needs 0 <= low < high")
-        self.inner, self.family, self.p, self.band_m, self.tries = inner, family, p, (lo, hi), tries
-        self._sampler: EpisodeSampler | None = None
-        self.redrawn = 0
-        """Episodes given a near-hazard start (kept in the checkpoint with the source's state)."""
-        self.missed = 0
-        """Episodes where `tries` draws found no start in the band, kept as drawn."""
-
-    def _sampler_for(self, scenario: Scenario) -> EpisodeSampler:
-        if self._sampler is None or self._sampler.scenario is not scenario:
-            self._sampler = EpisodeSampler(scenario, self.family)  # a scene lasts several episodes
-        return self._sampler
+        super().__init__(inner, family)
+        self.p, self.band_m, self.tries = p, (lo, hi), tries
 
     def next(self, rng: np.random.RandomState) -> tuple[Scenario, Episode]:
         scenario, episode = self.inner.next(rng)
         if rng.random_sample() >= self.p:
             return scenario, episode
-        sampler = self._sampler_for(scenario)
+        sampler = self.sampler_for(scenario)
         g = np.random.default_rng(int(rng.randint(0, 2**31 - 1)))
         lo, hi = self.band_m
         target = sampler.scene.conductor_index(episode.target_conductor)  # the tool may touch its own line
@@ -71,10 +62,3 @@ class NearHazardStarts:
                 return scenario, dataclasses.replace(episode, q0_rad=q)
         self.missed += 1
         return scenario, episode
-
-    def state(self) -> dict[str, Any]:
-        return {"inner": self.inner.state(), "redrawn": self.redrawn, "missed": self.missed}
-
-    def load_state(self, state: dict[str, Any]) -> None:
-        self.inner.load_state(state["inner"])
-        self.redrawn, self.missed = int(state["redrawn"]), int(state["missed"])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 from hotstick.learn.config import TrainConfig
+from hotstick.learn.far_phase import FarPhaseTargets
 from hotstick.learn.near_hazard import NearHazardStarts
 from hotstick.learn.revisit import FailureRevisits
 from hotstick.sim.episodes import EpisodeSource, FamilyEpisodes, FixedEpisode, default_scenario
@@ -36,9 +37,12 @@ def episode_source_for(cfg: TrainConfig) -> EpisodeSource:
 
 
 def training_source_for(cfg: TrainConfig) -> EpisodeSource:
-    """The training episodes: the setting's, with starts moved near a hazard when `near_hazard_starts`
-    > 0 and failed episodes revisited, as they were, when `revisit_failures` > 0."""
+    """The training episodes: the setting's, with targets moved past the nearest phase when
+    `far_phase_targets` > 0, starts moved near a hazard when `near_hazard_starts` > 0 and failed
+    episodes revisited, as they were, when `revisit_failures` > 0."""
     source = episode_source_for(cfg)
+    if cfg.far_phase_targets > 0:
+        source = FarPhaseTargets(source, cfg.family, cfg.far_phase_targets)
     if cfg.near_hazard_starts > 0:
         source = NearHazardStarts(source, cfg.family, cfg.near_hazard_starts, cfg.near_hazard_band_m)
     if cfg.revisit_failures > 0:

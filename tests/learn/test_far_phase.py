@@ -1,0 +1,70 @@
+import json
+
+import numpy as np
+import pytest
+
+from hotstick.learn.checkpoint import load_checkpoint
+from hotstick.learn.config import ConfigError, TrainConfig, from_jsonable, to_jsonable, validate
+from hotstick.learn.far_phase import FarPhaseTargets, nearest_phase
+from hotstick.learn.train import train
+from hotstick.sim.episodes import FamilyEpisodes
+from hotstick.sim.families import EpisodeSampler
+from tests.learn.test_train import _cfg
+
+
+def test_redrawn_episodes_aim_past_the_nearest_phase_and_are_the_familys_own():
+    plain, far = FamilyEpisodes("liveline"), FarPhaseTargets(FamilyEpisodes("liveline"), "liveline", 1.0)
+    phases_before, phases_after = [], []
+    for k in range(24):
+        (scene_a, ep_a), (scene_b, ep_b) = plain.next(np.random.RandomState(k)), far.next(np.random.RandomState(k))
+        assert scene_a.to_dict() == scene_b.to_dict()  # the scene stays
+        assert nearest_phase(scene_b) == "A"  # the family's phase A is the nearest
+        phases_before.append(ep_a.target_conductor)
+        phases_after.append(ep_b.target_conductor)
+        sampler = EpisodeSampler(scene_b, "liveline")
+        assert sampler.config_ok(ep_b.q0_rad, -1, at_goal=False)  # a free start
+        assert sampler.goal_configuration(ep_b, np.random.default_rng(k)) is not None  # a reachable target
+    assert far.redrawn + far.missed == phases_before.count("A")
+    assert far.redrawn >= phases_before.count("A") // 2
+    assert phases_after.count("A") == far.missed < phases_before.count("A")
+
+
+def test_with_no_chance_the_episodes_are_the_inner_sources():
+    plain, far = FamilyEpisodes("liveline"), FarPhaseTargets(FamilyEpisodes("liveline"), "liveline", 0.0)
+    rng_a, rng_b = np.random.RandomState(4), np.random.RandomState(4)
+    for _ in range(5):
+        (_, a), (_, b) = plain.next(rng_a), far.next(rng_b)
+        np.testing.assert_array_equal(a.target_xyz, b.target_xyz)
+        rng_a.random_sample()  # the wrapper's draw that decides whether to redraw
+    assert far.redrawn == 0
+
+
+def test_a_restored_source_gives_the_same_episodes():
+    src = FarPhaseTargets(FamilyEpisodes("liveline"), "liveline", 1.0)
+    rng = np.random.RandomState(5)
+    for _ in range(4):
+        src.next(rng)
+    restored = FarPhaseTargets(FamilyEpisodes("liveline"), "liveline", 1.0)
+    restored.load_state(json.loads(json.dumps(src.state())))
+    rng_a, rng_b = np.random.RandomState(6), np.random.RandomState(6)
+    for _ in range(4):
+        (_, a), (_, b) = src.next(rng_a), restored.next(rng_b)
+        np.testing.assert_array_equal(a.target_xyz, b.target_xyz)
+    assert restored.redrawn == src.redrawn and (restored.redrawn, restored.missed) != (0, 0)
+
+
+def test_far_phase_options_are_checked_and_recorded():
+    with pytest.raises(ConfigError, match="far_phase_targets"):
+        validate(TrainConfig(family="liveline", far_phase_targets=1.5))
+    with pytest.raises(ConfigError, match="far_phase_targets"):
+        validate(TrainConfig(family="paper", far_phase_targets=0.5))
+    with pytest.raises(ValueError, match="need conductors"):
+        FarPhaseTargets(FamilyEpisodes("paper"), "paper", 0.5)
+    cfg = TrainConfig(family="liveline", far_phase_targets=0.4)
+    assert from_jsonable(json.loads(json.dumps(to_jsonable(cfg)))) == cfg
+
+
+def test_a_training_run_aims_past_the_nearest_phase(tmp_path):
+    run = train(_cfg(tmp_path, family="liveline", seed=5, demo_steps=0, far_phase_targets=1.0, total_steps=400))
+    state = json.loads(load_checkpoint(run / "checkpoint.pt")["loop"]["episode_source"])
+    assert state["redrawn"] + state["missed"] > 0 and state["inner"]["scene"] is not None
