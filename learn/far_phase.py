@@ -1,9 +1,9 @@
 """Training targets past the nearest phase: more of the run spent reaching over a live conductor.
 
 `FarPhaseTargets` wraps the liveline family's source: with probability `p` an episode whose target
-lies on the phase nearest the base keeps its scene and has its episode (target and ready start) drawn
-again by the family's sampler until the target lies on another phase. Every episode it gives is one
-the family can give, with its witness; only the mix changes. Evaluation never sees it: it only wraps
+lies on the phase nearest the base keeps its scene and is drawn again by the family's sampler (its
+target and its start, of the run's start kind) until the target lies on another phase. Every episode
+it gives is one the family can give, with its witness; only the mix changes. Evaluation never sees it: it only wraps
 the training source. A target on a far phase is reached past the nearest one, and held-out episodes
 collide there several times as often (docs/results.md, "targets on every phase").
 """
@@ -36,12 +36,12 @@ class FarPhaseTargets(RedrawnSource):
     nearest phase (`nearest_phase`) by one of the same scene aimed at another phase; it keeps the
     episode as it was when `tries` draws find none (a scene whose far phases are out of reach)."""
 
-    def __init__(self, inner: EpisodeSource, family: str, p: float, tries: int = 60) -> None:
+    def __init__(self, inner: EpisodeSource, family: str, p: float, tries: int = 60, start: str = "ready") -> None:
         if not 0.0 <= p <= 1.0:
             raise ValueError(f"p = {p}: the chance of a far-phase target must be in [0, 1]")
         if family != "liveline":
             raise ValueError(f"family = {family!r}: far-phase targets need conductors (liveline)")
-        super().__init__(inner, family)
+        super().__init__(inner, family, start)
         self.p, self.tries = p, tries
 
     def next(self, rng: np.random.RandomState) -> tuple[Scenario, Episode]:

@@ -1,5 +1,6 @@
-"""What the training sources that redraw part of an episode share: the wrapped source, a sampler per
-scene, and the counts a checkpoint keeps so a resumed run meets the same episodes."""
+"""What the training sources that redraw part of an episode share: the wrapped source, whose state a
+checkpoint keeps so a resumed run meets the same episodes, a sampler per scene, and how many episodes
+were redrawn."""
 
 from __future__ import annotations
 
@@ -13,8 +14,8 @@ from hotstick.sim.families import EpisodeSampler
 class RedrawnSource:
     """The base of `NearHazardStarts` and `FarPhaseTargets`: `next` is theirs."""
 
-    def __init__(self, inner: EpisodeSource, family: str) -> None:
-        self.inner, self.family = inner, family
+    def __init__(self, inner: EpisodeSource, family: str, start: str = "ready") -> None:
+        self.inner, self.family, self.start = inner, family, start
         self._sampler: EpisodeSampler | None = None
         self.redrawn = 0
         """Episodes redrawn (kept in the checkpoint with the source's state)."""
@@ -22,9 +23,10 @@ class RedrawnSource:
         """Episodes where no redraw was found, kept as drawn."""
 
     def sampler_for(self, scenario: Scenario) -> EpisodeSampler:
-        """The family's sampler on `scenario`, built once a scene (a scene lasts several episodes)."""
+        """The family's sampler on `scenario` with the run's start kind, built once a scene (a scene
+        lasts several episodes)."""
         if self._sampler is None or self._sampler.scenario is not scenario:
-            self._sampler = EpisodeSampler(scenario, self.family)
+            self._sampler = EpisodeSampler(scenario, self.family, self.start)
         return self._sampler
 
     def state(self) -> dict[str, Any]:

@@ -42,7 +42,7 @@ def training_source_for(cfg: TrainConfig) -> EpisodeSource:
     episodes revisited, as they were, when `revisit_failures` > 0."""
     source = episode_source_for(cfg)
     if cfg.far_phase_targets > 0:
-        source = FarPhaseTargets(source, cfg.family, cfg.far_phase_targets)
+        source = FarPhaseTargets(source, cfg.family, cfg.far_phase_targets, start=cfg.start)
     if cfg.near_hazard_starts > 0:
         source = NearHazardStarts(source, cfg.family, cfg.near_hazard_starts, cfg.near_hazard_band_m)
     if cfg.revisit_failures > 0:
