@@ -172,7 +172,7 @@ PAPER_PRESET: dict[str, Any] = {
 
 FAMILY_DEFAULTS: dict[str, dict[str, Any]] = {
     "paper": {"total_steps": 600_000, "clearance_floor": 0.2},
-    "liveline": {"total_steps": 400_000, "clearance_floor": 0.3},
+    "liveline": {"total_steps": 600_000, "clearance_floor": 0.2},
 }
 """The options whose default depends on the family (None in TrainConfig until resolved)."""
 

@@ -14,17 +14,20 @@ def test_a_run_without_a_readable_config_is_labelled_with_the_defaults(tmp_path:
     assert recorded_config(tmp_path) == TrainConfig(out=tmp_path)
 
 
-def test_the_family_sets_the_budget_and_the_floor_unless_they_are_given(tmp_path: Path):
+def test_the_family_sets_the_budget_and_the_floor_unless_they_are_given(tmp_path: Path, monkeypatch):
+    from hotstick.learn import config
     from hotstick.learn.config import FAMILY_DEFAULTS, from_jsonable, load_config_file, to_jsonable
     from hotstick.tools.train_cmd import parse_train_options
 
     paper, liveline = parse_train_options([]), parse_train_options(["--family", "liveline"])
     assert (paper.total_steps, paper.clearance_floor) == (600_000, 0.2)
-    assert (liveline.total_steps, liveline.clearance_floor) == (400_000, 0.3)
+    assert (liveline.total_steps, liveline.clearance_floor) == (600_000, 0.2)
     assert set(FAMILY_DEFAULTS["paper"]) == set(FAMILY_DEFAULTS["liveline"])
     given = parse_train_options(["--family", "liveline", "--total-steps", "1000", "--clearance-floor", "0.5"])
     assert (given.total_steps, given.clearance_floor) == (1000, 0.5)
     # Resolved after the file and the flags: a file's family overridden by a flag takes the flag's.
+    # The two families' defaults are equal today, so they are told apart here.
+    monkeypatch.setitem(config.FAMILY_DEFAULTS, "liveline", {"total_steps": 400_000, "clearance_floor": 0.3})
     f = tmp_path / "c.toml"
     f.write_text('family = "paper"\nseed = 7\n')
     cfg = parse_train_options(["--family", "liveline"], load_config_file(f))
