@@ -17,6 +17,9 @@ def test_each_shipped_policy_reproduces_its_committed_evaluation_episode_by_epis
     r = evaluate_policy(shipped_policy(family), committed["scenarios"], LEADING_EPISODES, committed["seed"])
     assert r["episode_outcomes"] == committed["episode_outcomes"][:LEADING_EPISODES]
     assert r["algo"] == committed["algo"] and r["actor"] == committed["actor"]
+    # Each episode counted under the phase it aimed at (paper scenes have no conductors).
+    phases = r["by_target_conductor"]
+    assert sum(p["episodes"] for p in phases.values()) == (LEADING_EPISODES if family == "liveline" else 0)
 
 
 def test_an_artifact_takes_no_actor_and_a_broken_one_is_refused_by_name(tmp_path):

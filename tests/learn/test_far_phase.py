@@ -105,4 +105,4 @@ def test_far_phase_options_are_checked_and_recorded():
 def test_a_training_run_aims_past_the_nearest_phase(tmp_path):
     run = train(_cfg(tmp_path, family="liveline", seed=5, demo_steps=0, far_phase_targets=1.0, total_steps=400))
     state = json.loads(load_checkpoint(run / "checkpoint.pt")["loop"]["episode_source"])
-    assert state["redrawn"] + state["missed"] > 0 and state["inner"]["scene"] is not None
+    assert state["redrawn"] > 0 and state["inner"]["scene"] is not None

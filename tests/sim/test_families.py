@@ -60,9 +60,20 @@ def test_liveline_scenes_stay_in_the_envelope():
     assert np.all(np.ptp(np.array(sections), axis=0) > 0.04)
 
 
-def test_liveline_targets_are_drawn_on_every_phase_the_arm_reaches():
+def test_liveline_targets_are_drawn_on_every_phase_the_arm_reaches(monkeypatch):
     from collections import Counter
 
+    # Count the phases proposed to the reach witness as well as the ones that pass it.
+    proposed = Counter()
+    draw = EpisodeSampler._liveline_target
+
+    def counted(self, rng):
+        got = draw(self, rng)
+        if got is not None:
+            proposed[got[2]] += 1
+        return got
+
+    monkeypatch.setattr(EpisodeSampler, "_liveline_target", counted)
     phases = Counter()
     for seed in range(12):
         sampler = EpisodeSampler(family_scene("liveline", np.random.default_rng(seed)), "liveline")
@@ -71,8 +82,10 @@ def test_liveline_targets_are_drawn_on_every_phase_the_arm_reaches():
             got = sampler.sample_episode(rng)
             assert got is not None
             phases[got[0].target_conductor] += 1
-    # Phase A is nearest and the most often reachable, but B is drawn as often as the arm reaches it
-    # (a fixed one in five for B would give about 4 here). C is mostly out of reach with clearance.
+    # Every phase is proposed alike; the witness keeps the ones the arm reaches with clearance.
+    # Phase A is nearest and the most often reachable, B often, C mostly out of reach.
+    total = sum(proposed.values())
+    assert set(proposed) == {"A", "B", "C"} and all(n > 0.25 * total for n in proposed.values()), proposed
     assert phases["A"] > phases["B"] >= 12, phases
 
 

@@ -96,8 +96,13 @@ def test_eval_takes_an_onnx_artifact_with_the_safety_layer_on(tmp_path):
     assert r["episodes"] == 2 and r["safety"] and r["algo"] == "per-ddpg"
     assert r["collision_rate"] == 0.0  # with the layer in the loop nothing is touched or entered
     assert abs(r["success_rate"] + r["collision_rate"] + r["incomplete_rate"] - 1.0) < 1e-9
-    # The task's reward, summed over the control steps the layer drove (it read 0.00 before).
+    # The task's reward, summed over the control steps the layer drove.
     assert np.isfinite(r["mean_return"]) and r["mean_return"] != 0.0
+    # Through the layer too, each episode is counted under the phase it aimed at.
+    args = ["eval", "--policy", str(shipped_policy("liveline")), "--scenarios", "liveline", "--episodes", "1"]
+    assert main([*args, "--safety", "on", "--seed", "5", "--json", str(out), "--quiet"]) == 0
+    phases = json.loads(out.read_text())["by_target_conductor"]
+    assert sum(p["episodes"] for p in phases.values()) == 1 and set(phases) <= {"A", "B", "C"}
 
 
 def test_eval_of_one_episode_runs_only_that_target_and_refuses_a_missing_one(tmp_path, capsys):

@@ -26,7 +26,7 @@ def test_the_family_sets_the_budget_and_the_floor_unless_they_are_given(tmp_path
     given = parse_train_options(["--family", "liveline", "--total-steps", "1000", "--clearance-floor", "0.5"])
     assert (given.total_steps, given.clearance_floor) == (1000, 0.5)
     # Resolved after the file and the flags: a file's family overridden by a flag takes the flag's.
-    # The two families' defaults are equal today, so they are told apart here.
+    # Different defaults for liveline, so that which family's were taken can be seen.
     monkeypatch.setitem(config.FAMILY_DEFAULTS, "liveline", {"total_steps": 400_000, "clearance_floor": 0.3})
     f = tmp_path / "c.toml"
     f.write_text('family = "paper"\nseed = 7\n')
