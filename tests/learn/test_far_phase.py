@@ -103,6 +103,7 @@ def test_far_phase_options_are_checked_and_recorded():
 
 
 def test_a_training_run_aims_past_the_nearest_phase(tmp_path):
-    run = train(_cfg(tmp_path, family="liveline", seed=5, demo_steps=0, far_phase_targets=1.0, total_steps=400))
+    # Seed 4's first scene has a far phase in reach (in some scenes no phase past A is reachable).
+    run = train(_cfg(tmp_path, family="liveline", seed=4, demo_steps=0, far_phase_targets=1.0, total_steps=400))
     state = json.loads(load_checkpoint(run / "checkpoint.pt")["loop"]["episode_source"])
     assert state["redrawn"] > 0 and state["inner"]["scene"] is not None
