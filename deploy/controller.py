@@ -105,6 +105,10 @@ class Telemetry:
     """The planned transfer gave this cycle's nominal command."""
     v_nom_rad_s: list[np.ndarray] = field(default_factory=list)
     """The nominal command the layer was given (the policy's, held between its ticks)."""
+    filter_active: list[str] = field(default_factory=list)
+    """The filter's tightest row by name, or the bound that limited the command ('' without a solve)."""
+    filter_change_rad_s: list[float] = field(default_factory=list)
+    """|v - v_nom| of the filter's solve: how far it moved the nominal command (nan without a solve)."""
 
     def columns(self) -> dict[str, np.ndarray]:
         return {
@@ -122,6 +126,8 @@ class Telemetry:
             "policy_tick": np.array(self.policy_tick),
             "transfer": np.array(self.transfer),
             "v_nom_rad_s": np.array(self.v_nom_rad_s),
+            "filter_active": np.array(self.filter_active, dtype=str),
+            "filter_change_rad_s": np.array(self.filter_change_rad_s),
         }
 
 
@@ -409,6 +415,8 @@ class Controller:
         tel.q_cmd_rad.append(q_cmd.copy())
         tel.dq_rad_s.append(dq.copy())
         tel.filter_status.append(int(r.filter.status) if r.filter is not None else int(FilterStatus.FALLBACK))
+        tel.filter_active.append(r.filter.active if r.filter is not None else "")
+        tel.filter_change_rad_s.append(r.filter.change_rad_s if r.filter is not None else float("nan"))
         tel.min_margin_m.append(min(clear.min_conductor_margin_m, NO_HAZARD_M))
         tel.compute_us.append(compute_us)
         tel.policy_us.append(policy_us)

@@ -82,6 +82,9 @@ def test_a_policy_tick_sets_the_command_at_the_policy_rate_and_the_arm_follows(r
     assert set(changed) <= set(range(5, 30, 5))  # held between ticks
     moved = np.max(np.abs(arm.physics.data.qpos[:6] - q0))
     assert moved > 1e-3  # the command reached the joints through the layer and the drives
+    # Each cycle records what the filter did with the command: its tightest row, and how far it moved it.
+    assert len(tel["filter_active"]) == len(tel["filter_status"]) == 30
+    assert all(name for name in tel["filter_active"]) and np.all(tel["filter_change_rad_s"] >= 0)
     assert arm.clearance_violations == arm.collisions == arm.limit_violations == 0
 
 
