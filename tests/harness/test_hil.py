@@ -74,6 +74,15 @@ def test_hil_runs_the_whole_path_and_writes_the_report(tmp_path, small_policy):
         assert (out / png).stat().st_size > 2000
     tel = np.load(out / "telemetry-0.npz")
     assert tel["q_rad"].shape[1] == 6 and len(tel["t_s"]) == r["per_episode"][0]["cycles"]
+    # The filter's per-cycle record, summarized by outcome over every cycle of the run.
+    from hotstick.harness.filter_interventions import filter_interventions
+
+    summary = filter_interventions(out)
+    assert sum(g["episodes"] for g in summary.values()) == len(r["per_episode"])
+    assert sum(g["cycles"] for g in summary.values()) == sum(e["cycles"] for e in r["per_episode"])
+    for g in summary.values():
+        assert 0 <= g["change_rad_s"]["p50"] <= g["change_rad_s"]["p99"] and 0 <= g["changed_over_large"] <= 1
+        assert not g["tightest_rows"] or abs(sum(g["tightest_rows"].values()) - 1) < 1e-9
 
 
 @pytest.mark.parametrize("arm_process", ["off", "on"])
