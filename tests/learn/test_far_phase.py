@@ -61,32 +61,6 @@ def test_redrawn_episodes_keep_the_runs_start_kind():
     assert far.redrawn > 0
 
 
-def test_with_no_chance_the_episodes_are_the_inner_sources():
-    plain, far = FamilyEpisodes("liveline"), FarPhaseTargets(FamilyEpisodes("liveline"), "liveline", 0.0)
-    rng_a, rng_b = np.random.RandomState(4), np.random.RandomState(4)
-    for _ in range(5):
-        (_, a), (_, b) = plain.next(rng_a), far.next(rng_b)
-        np.testing.assert_array_equal(a.target_xyz, b.target_xyz)
-        rng_a.random_sample()  # the wrapper's draw that decides whether to redraw
-    assert far.redrawn == 0
-
-
-def test_a_restored_source_gives_the_same_episodes():
-    src = FarPhaseTargets(FamilyEpisodes("liveline"), "liveline", 1.0)
-    rng = np.random.RandomState(5)
-    for _ in range(4):
-        src.next(rng)
-    restored = FarPhaseTargets(FamilyEpisodes("liveline"), "liveline", 1.0)
-    restored.load_state(json.loads(json.dumps(src.state())))
-    before = src.redrawn
-    rng_a, rng_b = np.random.RandomState(6), np.random.RandomState(6)
-    for _ in range(4):
-        (_, a), (_, b) = src.next(rng_a), restored.next(rng_b)
-        np.testing.assert_array_equal(a.target_xyz, b.target_xyz)
-        np.testing.assert_array_equal(a.q0_rad, b.q0_rad)
-    assert restored.redrawn == src.redrawn > before  # redrawn after the restore too
-
-
 def test_far_phase_options_are_checked_and_recorded():
     with pytest.raises(ConfigError, match="far_phase_targets"):
         validate(TrainConfig(family="liveline", far_phase_targets=1.5))

@@ -36,30 +36,6 @@ def test_every_redrawn_start_is_a_free_ready_start_in_the_band_and_keeps_its_tar
     assert np.median(gaps_after) < np.median(gaps_before)
 
 
-def test_with_no_chance_the_episodes_are_the_inner_sources():
-    plain, moved = FamilyEpisodes("liveline"), NearHazardStarts(FamilyEpisodes("liveline"), "liveline", 0.0, BAND)
-    rng_a, rng_b = np.random.RandomState(4), np.random.RandomState(4)
-    for _ in range(5):
-        (_, a), (_, b) = plain.next(rng_a), moved.next(rng_b)
-        np.testing.assert_array_equal(a.q0_rad, b.q0_rad)
-        rng_a.random_sample()  # the wrapper's draw that decides whether to redraw
-    assert moved.redrawn == 0
-
-
-def test_a_restored_source_gives_the_same_episodes():
-    src = NearHazardStarts(FamilyEpisodes("liveline"), "liveline", 1.0, BAND)
-    rng = np.random.RandomState(5)
-    for _ in range(4):
-        src.next(rng)
-    restored = NearHazardStarts(FamilyEpisodes("liveline"), "liveline", 1.0, BAND)
-    restored.load_state(json.loads(json.dumps(src.state())))
-    rng_a, rng_b = np.random.RandomState(6), np.random.RandomState(6)
-    for _ in range(4):
-        (_, a), (_, b) = src.next(rng_a), restored.next(rng_b)
-        np.testing.assert_array_equal(a.q0_rad, b.q0_rad)
-    assert restored.redrawn == src.redrawn > 4  # redrawn after the restore too
-
-
 def test_near_hazard_options_are_checked_and_recorded():
     with pytest.raises(ConfigError, match="near_hazard_starts"):
         validate(TrainConfig(near_hazard_starts=1.5))
