@@ -9,8 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-CHANGED_STATUS = 1
-"""`safety.filter.FilterStatus.MODIFIED` as the telemetry records it."""
+from hotstick.safety.filter import FilterStatus
 
 
 def filter_interventions(run_dir: Path, large_rad_s: float = 0.1) -> dict[str, dict]:
@@ -26,7 +25,7 @@ def filter_interventions(run_dir: Path, large_rad_s: float = 0.1) -> dict[str, d
         g = groups.setdefault("succeeded" if ep["success"] else "failed", {"change": [], "v_nom": [], "rows": []})
         g["change"].append(tel["filter_change_rad_s"])
         g["v_nom"].append(np.linalg.norm(tel["v_nom_rad_s"], axis=1))
-        g["rows"].extend(tel["filter_active"][tel["filter_status"] == CHANGED_STATUS].tolist())
+        g["rows"].extend(tel["filter_active"][tel["filter_status"] == int(FilterStatus.MODIFIED)].tolist())
     out = {}
     for name, g in groups.items():
         change, rows = np.concatenate(g["change"]), Counter(g["rows"])
