@@ -32,14 +32,17 @@ def evaluate_through_layer(
     progress: Callable[[int], None] | None = None,
     on_reset: Callable[[object], str] | None = None,
     position: dict | None = None,
+    layer_for: Callable[[object], object] | None = None,
 ) -> list[EpisodeRecord]:
     """`n` episodes of `policy_rad_s` (observation -> rad/s) from `source`, drawn with `seed`;
     `on_reset(task)` at each episode's start (a staged policy plans there) says how it started.
-    With `position` (`LiveLineReach.stream_position`), the episodes are the seed's from there on."""
+    With `position` (`LiveLineReach.stream_position`), the episodes are the seed's from there on.
+    `layer_for(task)` gives the layer of the task's scene (default: `SafetyLayer`, one per scene;
+    `harness.layer_ablation` passes parts of it)."""
     env = make_env(source, TaskConfig(time_limit_s=duration_s), seed=seed)
     if position is not None:
         env.task.seek(position)
-    layer_for = LayerPerScene(SafetyConfig())
+    layer_for = layer_for or LayerPerScene(SafetyConfig())
     rng = np.random.default_rng(seed)
     records: list[EpisodeRecord] = []
     scenes: list = []
