@@ -18,6 +18,7 @@ Only `layer` is the stack; the other parts are for finding causes and are never 
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -111,6 +112,25 @@ class PartPerScene:
         return self._layer
 
 
+def safety_config(assignments: list[str]) -> SafetyConfig:
+    """`SafetyConfig()` with "FIELD=VALUE" assignments of its numeric fields; ValueError naming a bad one."""
+    fields = {f.name: f for f in dataclasses.fields(SafetyConfig)}
+    changes: dict[str, float] = {}
+    for a in assignments:
+        name, sep, value = a.partition("=")
+        if not sep or name not in fields:
+            raise ValueError(f"--set {a!r}: not FIELD=VALUE with a SafetyConfig field ({', '.join(fields)})")
+        default = getattr(SafetyConfig(), name)
+        if isinstance(default, bool) or not isinstance(default, (int, float)):
+            raise ValueError(f"--set {a!r}: {name} is not a number")
+        try:
+            changes[name] = type(default)(value)
+        except ValueError:
+            kind = "an integer" if isinstance(default, int) else "a number"
+            raise ValueError(f"--set {a!r}: {value!r} is not {kind}") from None
+    return dataclasses.replace(SafetyConfig(), **changes)
+
+
 def layer_ablation(
     policy_path: Path,
     scenarios: str,
@@ -118,12 +138,14 @@ def layer_ablation(
     seed: int,
     parts: tuple[str, ...] = PARTS,
     progress: Callable[[str, int], None] | None = None,
+    config: SafetyConfig | None = None,
 ) -> dict:
     """The report: the policy alone and through each part on the same `episodes` (drawn with `seed`),
     each part's rates, outcomes and layer stops, and its paired comparison with alone
-    (`learn.compare.compare`: A is alone, B the part)."""
+    (`learn.compare.compare`: A is alone, B the part). `config`: the layer's (default `SafetyConfig()`)."""
+    config = config or SafetyConfig()
     for part in parts:
-        PartPerScene(part, SafetyConfig())  # an unknown part is refused before any episode runs
+        PartPerScene(part, config)  # an unknown part is refused before any episode runs
     policy = policy_under_test(Path(policy_path))
     limit_s = episode_limit_for(scenarios, None, None)
 
@@ -145,6 +167,7 @@ def layer_ablation(
         "seed": seed,
         "episodes": episodes,
         "code_version": code_version(),
+        "safety_config": dataclasses.asdict(config),
         "alone": alone,
         "parts": {},
     }
@@ -158,7 +181,7 @@ def layer_ablation(
             limit_s,
             progress=lambda k, p=part: progress and progress(p, k),
             on_reset=staged.start,
-            layer_for=PartPerScene(part, SafetyConfig()),
+            layer_for=PartPerScene(part, config),
         )
         r = report(recs)
         r["against_alone"] = compare(alone, r)

@@ -9,7 +9,7 @@ import json
 from pathlib import Path
 
 from hotstick.core.io import atomic_write_text
-from hotstick.harness.layer_ablation import PARTS, layer_ablation
+from hotstick.harness.layer_ablation import PARTS, layer_ablation, safety_config
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -19,14 +19,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=200, help="episodes per part")
     ap.add_argument("--seed", type=int, default=30000, help="the episodes' seed (as hotstick eval --seed)")
     ap.add_argument("--parts", nargs="+", default=list(PARTS), choices=PARTS, help="parts to run, in order")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="a safety.config.SafetyConfig field for every part, e.g. barrier_rate_per_s=3 (repeatable)",
+    )
     ap.add_argument("--json", type=Path, help="write the report here")
     args = ap.parse_args(argv)
+    try:
+        config = safety_config(args.set)
+    except ValueError as exc:
+        ap.error(str(exc))
 
     def progress(part: str, k: int) -> None:
         if k % 25 == 0 or k == args.episodes:
             print(f"  {part}: {k}/{args.episodes}", flush=True)
 
-    r = layer_ablation(args.policy, args.scenarios, args.episodes, args.seed, tuple(args.parts), progress)
+    r = layer_ablation(args.policy, args.scenarios, args.episodes, args.seed, tuple(args.parts), progress, config)
     a = r["alone"]
     print(f"{r['policy']} on {r['scenarios']}, {r['episodes']} episodes, seed {r['seed']} ({r['code_version']})")
     print(f"  {'':<20} success  collision  incomplete   lost  gained  p (success)")
